@@ -1,0 +1,19 @@
+"""Errors raised by the policy-server clients.
+
+One hierarchy, so a runner can catch :class:`PolicyServerError` once, record the failure in the
+episode's ``info`` and move on, while configuration mistakes stay ``ValueError``/``TypeError``.
+"""
+
+from __future__ import annotations
+
+
+class PolicyServerError(RuntimeError):
+    """A policy server failed or answered with an error (its own text is in the message)."""
+
+
+class PolicyServerUnreachable(PolicyServerError):
+    """No connection to the policy server could be opened before the connect deadline."""
+
+
+class PolicyServerTimeout(PolicyServerError):
+    """The policy server accepted the request but sent no reply within ``timeout_s``."""
