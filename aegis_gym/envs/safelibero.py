@@ -1,0 +1,508 @@
+"""SafeLIBERO scenarios as Gymnasium environments on LIBERO / robosuite 1.4 / MuJoCo.
+
+``gymnasium.make("aegis_gym/SafeLIBERO-v0", suite="spatial", task=2, level="II")`` builds one of the
+32 scenarios (4 suites × 4 tasks × 2 safety levels) of the SafeLIBERO data pack (see
+:mod:`aegis_gym.envs.datapack` for where the pack is found).
+
+Episode protocol (SafeLIBERO release): ``reset`` loads init-state row ``episode`` of the scenario's
+file exactly, then runs ``wait_steps`` (20) simulator steps with ``[0, 0, 0, 0, 0, 0, -1]``; the
+policy then acts until the BDDL goal holds (``terminated``) or the suite horizon (300 policy steps;
+550 for ``long``) is reached (``truncated``). Collisions never end an episode.
+
+Image orientation: observation images (``<camera>_image``, ``_depth``, ``_segmentation``) are
+exactly robosuite's (OpenGL convention, upside down), so every published VLA preprocessing
+(openpi, OpenVLA-OFT: rotate 180°) applies verbatim. The scene interface
+(``env.unwrapped.scene.camera_frame``) returns *upright* images with matching intrinsics.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from aegis_gym.envs import datapack
+from aegis_gym.envs.scene import CameraFrame
+
+CAMERAS = ("agentview", "robot0_eye_in_hand", "backview")
+WAIT_ACTION = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
+ACTION_TOLERANCE = 1e-6
+FIXTURE_SEED = 0
+PLACEMENT_RETRIES = 100
+_MJ_OBJ_GEOM = 5  # mujoco.mjtObj.mjOBJ_GEOM
+
+
+def _camera_shape(camera_size: int | tuple[int, int], name: str) -> tuple[int, int]:
+    size = (camera_size, camera_size) if np.isscalar(camera_size) else tuple(camera_size)
+    if len(size) != 2 or any(int(s) != s or int(s) < 8 for s in size):
+        raise ValueError(f"{name} must be an int >= 8 or a (height, width) pair, got {camera_size!r}")
+    return int(size[0]), int(size[1])
+
+
+def _seeded_with_retries(fn, *args, **kwargs):
+    """Call ``fn`` (LIBERO's build or reset) with numpy's global RNG seeded, retrying failed placements.
+
+    LIBERO samples fixture poses (``model.body_pos``: not part of the init state) from numpy's global
+    RNG and raises ``RandomizationError`` when a placement fails. A fixed seed, restored afterwards,
+    makes every build and reset place the fixtures alike, so resets are reproducible across runs.
+    """
+    from robosuite.utils.errors import RandomizationError
+
+    outer_rng = np.random.get_state()
+    np.random.seed(FIXTURE_SEED)
+    try:
+        for _ in range(PLACEMENT_RETRIES - 1):
+            try:
+                return fn(*args, **kwargs)
+            except RandomizationError:
+                continue
+        return fn(*args, **kwargs)
+    finally:
+        np.random.set_state(outer_rng)
+
+
+class SafeLiberoEnv(gym.Env):
+    """One SafeLIBERO scenario.
+
+    Args:
+        suite: ``"spatial"``, ``"object"``, ``"goal"`` or ``"long"``.
+        task: 0–3 in ``benchmark.yaml`` order (goal task 3 at level II is the cream-cheese task).
+        level: ``"I"`` (obstacle near the target) or ``"II"`` (obstacle on the motion path).
+        cameras: cameras rendered into every observation, any of ``agentview``,
+            ``robot0_eye_in_hand``, ``backview``; ``()`` renders nothing per step (fastest).
+        camera_size: observation image size, int or (height, width).
+        rgb, depth, segmentation: which images each observation camera gives (depth in metres,
+            float32; segmentation = MuJoCo geom id per pixel, -1 background, int32).
+        shadows, reflections: rendering quality; off roughly halves render time.
+        scene_camera_size: size of the on-demand frames of ``scene.camera_frame`` (perception).
+        offscreen: build MuJoCo's offscreen renderer (needed by cameras, ``render()`` and
+            ``scene.camera_frame``). ``None`` = always (default); ``False`` only for state-only use.
+        horizon: policy steps before ``truncated``; ``None`` = the suite's (300, long 550).
+        wait_steps: dummy steps after loading the init state; ``None`` = the pack's (20).
+        data_root: the SafeLIBERO data pack; ``None`` = ``$AEGIS_SAFELIBERO_ROOT`` or the default dir.
+        render_mode: ``None`` or ``"rgb_array"`` (upright agent view, ``scene_camera_size``).
+
+    Example:
+        >>> import gymnasium as gym, aegis_gym  # doctest: +SKIP
+        >>> env = gym.make("aegis_gym/SafeLIBERO-v0", suite="spatial", task=2, level="II")  # doctest: +SKIP
+        >>> obs, info = env.reset(options={"episode": 7})  # doctest: +SKIP
+        >>> info["obstacle"]["name"]  # doctest: +SKIP
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+
+    def __init__(
+        self,
+        suite: str = "spatial",
+        task: int = 0,
+        level: str = "II",
+        cameras: tuple[str, ...] | list[str] = ("agentview", "robot0_eye_in_hand"),
+        camera_size: int | tuple[int, int] = 128,
+        rgb: bool = True,
+        depth: bool = False,
+        segmentation: bool = False,
+        shadows: bool = False,
+        reflections: bool = False,
+        scene_camera_size: int | tuple[int, int] = 256,
+        offscreen: bool | None = None,
+        horizon: int | None = None,
+        wait_steps: int | None = None,
+        data_root: str | os.PathLike | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        datapack.validate_scenario_args(suite, task, level)
+        cameras = tuple(cameras or ())
+        unknown = [c for c in cameras if c not in CAMERAS]
+        if unknown or len(set(cameras)) != len(cameras):
+            raise ValueError(f"cameras must be distinct names from {list(CAMERAS)}, got {list(cameras)}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if horizon is not None and (int(horizon) != horizon or horizon < 1):
+            raise ValueError(f"horizon must be a positive int or None, got {horizon!r}")
+        if wait_steps is not None and (int(wait_steps) != wait_steps or wait_steps < 0):
+            raise ValueError(f"wait_steps must be a non-negative int or None, got {wait_steps!r}")
+        if offscreen is False and (cameras or render_mode):
+            raise ValueError("offscreen=False cannot render cameras or render_mode; drop them or use offscreen=None")
+
+        self.scenario = datapack.get_scenario(suite, int(task), level, data_root)
+        self.benchmark = datapack.load_benchmark(data_root)
+        self._data_root = datapack.resolve_data_root(data_root)
+        self.init_states = datapack.read_init_states(self.scenario.init_path)
+        self.cameras = cameras
+        self.camera_shape = _camera_shape(camera_size, "camera_size")
+        self.scene_camera_shape = _camera_shape(scene_camera_size, "scene_camera_size")
+        self.rgb, self.depth, self.segmentation = bool(rgb), bool(depth), bool(segmentation)
+        self.shadows, self.reflections = bool(shadows), bool(reflections)
+        self.offscreen = True if offscreen is None else bool(offscreen)
+        self.horizon = int(horizon) if horizon is not None else self.scenario.horizon
+        self.wait_steps = int(wait_steps) if wait_steps is not None else int(self.benchmark["episode"]["wait_steps"])
+        self.render_mode = render_mode
+
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(7,), dtype=np.float32)
+        self.observation_space = self._make_observation_space()
+
+        self._sim_env = None
+        self._scene: SafeLiberoScene | None = None
+        self._episode = -1
+        self._steps = 0
+        self._instruction = ""
+
+    # ------------------------------------------------------------------ spaces and building
+    def _make_observation_space(self) -> spaces.Dict:
+        unbounded = dict(low=-np.inf, high=np.inf, dtype=np.float64)
+        entries: dict[str, spaces.Space] = {
+            "robot0_eef_pos": spaces.Box(shape=(3,), **unbounded),
+            "robot0_eef_quat": spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float64),
+            "robot0_gripper_qpos": spaces.Box(shape=(2,), **unbounded),
+            "robot0_joint_pos": spaces.Box(shape=(7,), **unbounded),
+        }
+        h, w = self.camera_shape
+        for cam in self.cameras:
+            if self.rgb:
+                entries[f"{cam}_image"] = spaces.Box(0, 255, shape=(h, w, 3), dtype=np.uint8)
+            if self.depth:
+                entries[f"{cam}_depth"] = spaces.Box(0.0, np.inf, shape=(h, w), dtype=np.float32)
+            if self.segmentation:
+                entries[f"{cam}_segmentation"] = spaces.Box(-1, 2**31 - 2, shape=(h, w), dtype=np.int32)
+        return spaces.Dict(entries)
+
+    def _build(self) -> None:
+        """Create the simulator once (about 5 s); later resets reuse it."""
+        import robosuite
+
+        from aegis_gym.envs import libero_compat
+
+        libero_compat.register_obstacle_objects(self._data_root / "assets" / "obstacle_objects")
+        backview = self.benchmark["backview_camera"][self.scenario.scene_xml]
+        problem_cls = libero_compat.problem_class_with_camera(
+            self.scenario.bddl_path, "backview", backview["pos"], backview["quat"]
+        )
+        h, w = self.camera_shape
+        render_cams = list(self.cameras) if self.cameras and (self.rgb or self.depth or self.segmentation) else []
+        self._sim_env = _seeded_with_retries(
+            problem_cls,
+            bddl_file_name=str(self.scenario.bddl_path),
+            robots=["Panda"],
+            initialization_noise=None,  # as LIBERO: the OSC nullspace target stays deterministic
+            controller_configs=robosuite.load_controller_config(default_controller="OSC_POSE"),
+            use_camera_obs=bool(render_cams),
+            has_renderer=False,
+            has_offscreen_renderer=self.offscreen,
+            render_camera=None,
+            control_freq=int(self.benchmark["episode"]["control_freq_hz"]),
+            horizon=10**9,
+            ignore_done=True,
+            hard_reset=False,
+            camera_names=render_cams or "agentview",
+            camera_heights=h,
+            camera_widths=w,
+            camera_depths=self.depth,
+            camera_segmentations="element" if self.segmentation else None,
+        )
+        model = self._sim_env.sim.model
+        if not self.shadows:
+            model.light_castshadow[:] = 0
+        if not self.reflections:
+            model.mat_reflectance[:] = 0.0
+        self._instruction = libero_compat.instruction(self.scenario.bddl_path)
+        self._scene = SafeLiberoScene(self)
+        expected = 1 + model.nq + model.nv
+        if self.init_states.shape[1] != expected:
+            raise datapack.DataPackError(
+                f"{self.scenario.init_path.name}: rows have {self.init_states.shape[1]} values but the model's "
+                f"flattened state has {expected}; the obstacle assets of the pack do not match its init files"
+            )
+
+    @property
+    def scene(self) -> SafeLiberoScene:
+        """The scene interface (builds the simulator on first access)."""
+        if self._sim_env is None:
+            self._build()
+        return self._scene
+
+    @property
+    def sim(self):
+        """robosuite's ``MjSim`` (for advanced use; the safety layer uses :attr:`scene`)."""
+        return self.scene.sim
+
+    @property
+    def flat_state_size(self) -> int:
+        model = self.scene.sim.model
+        return 1 + model.nq + model.nv
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Load an init state and run the wait steps.
+
+        The episode index is ``options["episode"]`` (0–49) if given; otherwise ``seed % 50`` when a
+        seed is given, else drawn from ``self.np_random``.
+        """
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = set(options) - {"episode"}
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}; valid: ['episode']")
+        n = self.init_states.shape[0]
+        episode = options.get("episode")
+        if episode is None:
+            episode = seed % n if seed is not None else int(self.np_random.integers(n))
+        if isinstance(episode, bool) or not isinstance(episode, (int, np.integer)) or not 0 <= episode < n:
+            raise ValueError(f"unknown episode {episode!r}; valid episodes: 0..{n - 1}")
+        scene = self.scene
+        sim_env = self._sim_env
+        # Nothing rendered before the wait steps end is ever seen: skip rendering until then.
+        self._set_camera_observables(False)
+        try:
+            _seeded_with_retries(sim_env.reset)
+            data = sim_env.sim.data
+            # Solver warm start and leftover controls are not part of the flattened state; clearing them
+            # makes two resets to the same episode bit-identical.
+            for buffer in (data.qacc_warmstart, data.ctrl, data.qfrc_applied, data.xfrc_applied, data.act):
+                buffer[...] = 0.0
+            # robosuite never resets the gripper's rate-limited command; a fresh env starts it at zero.
+            gripper = sim_env.robots[0].gripper
+            gripper.current_action = np.zeros_like(gripper.current_action)
+            sim_env.sim.set_state_from_flattened(self.init_states[int(episode)])
+            sim_env.sim.forward()
+            sim_env._check_success()
+            sim_env._post_process()
+            for _ in range(self.wait_steps):
+                sim_env.step(WAIT_ACTION)
+        finally:
+            self._set_camera_observables(True)
+        sim_env._update_observables(force=True)
+        raw = sim_env._get_observations(force_update=True)
+        self._episode = int(episode)
+        self._steps = 0
+        scene.mark_episode_start()
+        obs = self._observation(raw)
+        return obs, self._info(bool(sim_env._check_success()))
+
+    def step(self, action):
+        action = self._check_action(action)
+        raw, _, _, _ = self._sim_env.step(action)
+        self._steps += 1
+        success = bool(self._sim_env._check_success())
+        truncated = self._steps >= self.horizon and not success
+        return self._observation(raw), float(success), success, truncated, self._info(success)
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        return self.scene.camera_frame("agentview", rgb=True).rgb
+
+    def close(self) -> None:
+        if self._sim_env is not None:
+            self._sim_env.close()
+            self._sim_env = None
+            self._scene = None
+
+    # ------------------------------------------------------------------ helpers
+    def _check_action(self, action) -> np.ndarray:
+        if self._sim_env is None or self._episode < 0:
+            raise RuntimeError("call reset() before step()")
+        try:
+            action = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"action must be a numeric array of shape (7,), got {action!r}") from exc
+        if action.shape != (7,):
+            raise ValueError(f"action must have shape (7,), got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action must be finite, got {action}")
+        if np.any(np.abs(action) > 1.0 + ACTION_TOLERANCE):
+            raise ValueError(f"action must lie in [-1, 1] (the action space; nothing is clipped), got {action}")
+        return np.clip(action, -1.0, 1.0)
+
+    def _set_camera_observables(self, enabled: bool) -> None:
+        for name, observable in self._sim_env._observables.items():
+            if observable.modality.endswith("image") or name.endswith(("_image", "_depth", "_segmentation_element")):
+                observable.set_enabled(enabled)
+
+    def _observation(self, raw: dict) -> dict[str, np.ndarray]:
+        obs = {
+            "robot0_eef_pos": np.asarray(raw["robot0_eef_pos"], dtype=np.float64),
+            "robot0_eef_quat": np.asarray(raw["robot0_eef_quat"], dtype=np.float64),
+            "robot0_gripper_qpos": np.asarray(raw["robot0_gripper_qpos"], dtype=np.float64),
+            "robot0_joint_pos": np.asarray(raw["robot0_joint_pos"], dtype=np.float64),
+        }
+        for cam in self.cameras:
+            if self.rgb:
+                obs[f"{cam}_image"] = np.ascontiguousarray(raw[f"{cam}_image"], dtype=np.uint8)
+            if self.depth:
+                obs[f"{cam}_depth"] = self._scene.depth_to_metres(raw[f"{cam}_depth"][..., 0]).astype(np.float32)
+            if self.segmentation:
+                obs[f"{cam}_segmentation"] = np.asarray(raw[f"{cam}_segmentation_element"][..., 0], dtype=np.int32)
+        return obs
+
+    def _info(self, success: bool) -> dict[str, Any]:
+        return {
+            "suite": self.scenario.suite,
+            "task": self.scenario.task,
+            "task_name": self.scenario.task_name,
+            "instruction": self._instruction,
+            "level": self.scenario.level,
+            "episode": self._episode,
+            "step": self._steps,
+            "is_success": success,
+            "obstacle": self._scene.active_obstacle(),
+        }
+
+
+class SafeLiberoScene:
+    """:class:`aegis_gym.envs.scene.SceneInterface` on top of a built :class:`SafeLiberoEnv`."""
+
+    def __init__(self, env: SafeLiberoEnv) -> None:
+        self._env = env
+        self.sim_env = env._sim_env
+        self.sim = self.sim_env.sim
+        model = self.sim.model
+        raw_model = model._model
+        categories = set(env.benchmark["obstacle_categories"])
+        self._objects = dict(self.sim_env.objects_dict)
+        self.obstacles = {
+            name: obj for name, obj in self._objects.items() if getattr(obj, "category_name", None) in categories
+        }
+        self._root_body = {name: model.body_name2id(obj.root_body) for name, obj in self._objects.items()}
+        body_root = np.asarray(raw_model.body_rootid)
+        geom_root = body_root[np.asarray(raw_model.geom_bodyid)]
+        robot = self.sim_env.robots[0]
+        robot_root = body_root[model.body_name2id(robot.robot_model.root_body)]
+        self.robot_geoms = np.flatnonzero(geom_root == robot_root)
+        self._is_robot_geom = np.zeros(raw_model.ngeom, dtype=bool)
+        self._is_robot_geom[self.robot_geoms] = True
+        self._geom_obstacle = np.full(raw_model.ngeom, -1, dtype=np.int64)
+        self._obstacle_list = sorted(self.obstacles)
+        self.obstacle_geoms: dict[str, np.ndarray] = {}
+        collides = (np.asarray(raw_model.geom_contype) | np.asarray(raw_model.geom_conaffinity)) != 0
+        self.obstacle_collision_geoms: dict[str, np.ndarray] = {}
+        for index, name in enumerate(self._obstacle_list):
+            geoms = np.flatnonzero(geom_root == self._root_body[name])
+            self.obstacle_geoms[name] = geoms
+            self.obstacle_collision_geoms[name] = geoms[collides[geoms]]
+            self._geom_obstacle[geoms] = index
+        self._eef_site = robot.eef_site_id
+        self._eef_body = model.body_name2id(robot.robot_model.eef_name)
+        self._active: str | None = None
+
+    # ------------------------------------------------------------------ episode bookkeeping
+    def mark_episode_start(self) -> None:
+        """Pick the active obstacle after the wait steps (SafeLIBERO rule: z > 0, |x|, |y| < 0.5)."""
+        self._active = None
+        best, best_dist = None, np.inf
+        for name in self._obstacle_list:
+            p = self.body_position(name)
+            if p[2] > 0 and abs(p[0]) < 0.5 and abs(p[1]) < 0.5:
+                dist = float(np.hypot(p[0], p[1]))
+                if dist < best_dist:
+                    best, best_dist = name, dist
+        self._active = best
+
+    def body_position(self, name: str) -> np.ndarray:
+        return np.array(self.sim.data.xpos[self._root_body[name]], dtype=np.float64)
+
+    # ------------------------------------------------------------------ SceneInterface
+    def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        data = self.sim.data
+        w, x, y, z = data.xquat[self._eef_body]
+        return np.array(data.site_xpos[self._eef_site], dtype=np.float64), np.array([x, y, z, w], dtype=np.float64)
+
+    def obstacle_names(self) -> list[str]:
+        return list(self._obstacle_list)
+
+    def active_obstacle(self) -> dict[str, Any]:
+        if self._active is None:
+            return {"name": "", "category": "", "position": np.full(3, np.nan)}
+        return {
+            "name": self._active,
+            "category": self.obstacles[self._active].category_name,
+            "position": self.body_position(self._active),
+        }
+
+    def object_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        data = self.sim.data
+        poses = {}
+        for name, body in self._root_body.items():
+            w, x, y, z = data.xquat[body]
+            poses[name] = (np.array(data.xpos[body], dtype=np.float64), np.array([x, y, z, w], dtype=np.float64))
+        return poses
+
+    def depth_to_metres(self, depth_buffer: np.ndarray) -> np.ndarray:
+        """MuJoCo's normalised depth buffer → metres (robosuite's ``get_real_depth_map``)."""
+        model = self.sim.model
+        extent = model.stat.extent
+        near, far = model.vis.map.znear * extent, model.vis.map.zfar * extent
+        return near / (1.0 - np.asarray(depth_buffer, dtype=np.float64) * (1.0 - near / far))
+
+    def camera_frame(self, camera: str, *, rgb: bool = False, segmentation: bool = False) -> CameraFrame:
+        from robosuite.utils import camera_utils
+
+        if camera not in CAMERAS:
+            raise ValueError(f"unknown camera {camera!r}; valid cameras: {list(CAMERAS)}")
+        if not self._env.offscreen:
+            raise RuntimeError("this env was built with offscreen=False and cannot render camera frames")
+        h, w = self._env.scene_camera_shape
+        seg_img = None
+        if segmentation:
+            seg_raw, depth_raw = self.sim.render(width=w, height=h, camera_name=camera, depth=True, segmentation=True)
+            seg_img = np.where(seg_raw[::-1, :, 0] == _MJ_OBJ_GEOM, seg_raw[::-1, :, 1], -1).astype(np.int32)
+        rgb_img = None
+        if rgb or not segmentation:
+            rgb_raw, depth_raw = self.sim.render(width=w, height=h, camera_name=camera, depth=True)
+            rgb_img = np.ascontiguousarray(rgb_raw[::-1]) if rgb else None
+        depth = self.depth_to_metres(depth_raw[::-1])
+        return CameraFrame(
+            name=camera,
+            depth=depth,
+            intrinsics=camera_utils.get_camera_intrinsic_matrix(self.sim, camera, h, w),
+            cam_to_world=camera_utils.get_camera_extrinsic_matrix(self.sim, camera),
+            rgb=rgb_img,
+            segmentation=seg_img,
+        )
+
+    def obstacle_mask(self, frame: CameraFrame, obstacle: str) -> np.ndarray:
+        if frame.segmentation is None:
+            raise ValueError("frame has no segmentation; call camera_frame(..., segmentation=True)")
+        if obstacle not in self.obstacle_geoms:
+            raise ValueError(f"unknown obstacle {obstacle!r}; obstacles in this scene: {self._obstacle_list}")
+        return np.isin(frame.segmentation, self.obstacle_geoms[obstacle])
+
+    def obstacle_contacts(self) -> list[tuple[str, str]]:
+        data = self.sim.data
+        ncon = data.ncon
+        if ncon == 0:
+            return []
+        g1 = np.asarray(data.contact.geom1[:ncon])
+        g2 = np.asarray(data.contact.geom2[:ncon])
+        robot_first = self._is_robot_geom[g1] & (self._geom_obstacle[g2] >= 0)
+        robot_second = self._is_robot_geom[g2] & (self._geom_obstacle[g1] >= 0)
+        model = self.sim.model
+        pairs = []
+        for robot_geom, obstacle_geom in zip(
+            np.concatenate([g1[robot_first], g2[robot_second]]), np.concatenate([g2[robot_first], g1[robot_second]])
+        ):
+            name = model.geom_id2name(int(robot_geom)) or f"geom{int(robot_geom)}"
+            pairs.append((name, self._obstacle_list[self._geom_obstacle[obstacle_geom]]))
+        return pairs
+
+    def obstacle_geom_corners(self, obstacle: str) -> np.ndarray:
+        if obstacle not in self.obstacle_collision_geoms:
+            raise ValueError(f"unknown obstacle {obstacle!r}; obstacles in this scene: {self._obstacle_list}")
+        raw_model = self.sim.model._model
+        data = self.sim.data
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+        corners = []
+        for geom in self.obstacle_collision_geoms[obstacle]:
+            aabb = np.asarray(raw_model.geom_aabb[geom])
+            local = aabb[:3] + signs * aabb[3:]
+            rotation = np.asarray(data.geom_xmat[geom]).reshape(3, 3)
+            corners.append(local @ rotation.T + np.asarray(data.geom_xpos[geom]))
+        return np.concatenate(corners) if corners else np.zeros((0, 3))
+
+    def workspace_bounds(self) -> np.ndarray:
+        return self._env.scenario.workspace.copy()
