@@ -85,7 +85,8 @@ class Pi05Policy(RemoteChunkedPolicy):
     ``timeout_s`` reconnects (re-reading the metadata) and is resent up to ``max_retries``
     times. A text frame from the server raises :class:`PolicyServerError` with its text.
     Keep-alive pings are off: openpi's server runs inference inside its event loop and cannot
-    answer pings during a slow first (compiling) call; ``timeout_s`` detects a dead server.
+    answer pings during a slow first (compiling) call; ``timeout_s`` detects a dead server, and
+    closing waits at most 1 s for a busy server's closing handshake.
 
     Args:
         host: server host name, or a full ``ws://`` / ``wss://`` URL.
@@ -142,6 +143,7 @@ class Pi05Policy(RemoteChunkedPolicy):
             additional_headers=self._headers(),
             open_timeout=self.timeout_s,
             ping_interval=None,
+            close_timeout=1.0,
         )
         try:
             frame = ws.recv(timeout=self.timeout_s)
