@@ -56,7 +56,8 @@ class OpenpiServer:
     """A minimal openpi websocket server: metadata first, then one reply per request.
 
     ``behaviour(n)`` decides what request number n (1-based) gets: ``"chunk"``, ``"drop"`` (close
-    without replying), ``"text"`` (an error text frame, then close) or ``"slow"`` (reply late).
+    without replying), ``"text"`` (an error text frame, then close), ``"slow"`` (reply late) or
+    ``"no_actions"`` (a reply without actions).
     """
 
     def __init__(self, behaviour=lambda n: "chunk", api_key: str | None = None, horizon: int = 10) -> None:
@@ -96,6 +97,9 @@ class OpenpiServer:
                     return
                 if what == "slow":
                     time.sleep(0.5)
+                if what == "no_actions":
+                    ws.send(server_encode({"error": "none"}))
+                    continue
                 reply = {"actions": chunk(len(self.requests), self.horizon), "server_timing": {"infer_ms": 1.0}}
                 ws.send(server_encode(reply))
         except websockets.exceptions.ConnectionClosed:
@@ -299,6 +303,14 @@ def test_malformed_reply_shape_is_an_error():
     with OpenpiServer(horizon=3) as server:
         policy = client(server)
         with pytest.raises(PolicyServerError, match=r"shape \(3, 7\); expected \(H, 7\) with H >= replan_steps = 5"):
+            policy.act(observation(), {"instruction": INSTRUCTION})
+        policy.close()
+
+
+def test_reply_without_actions_is_an_error():
+    with OpenpiServer(behaviour=lambda n: "no_actions") as server:
+        policy = client(server)
+        with pytest.raises(PolicyServerError, match=r"replied without 'actions': \{'error': 'none'\}"):
             policy.act(observation(), {"instruction": INSTRUCTION})
         policy.close()
 
