@@ -1,0 +1,18 @@
+"""Pure-numpy geometry: ellipsoids, minimum-volume enclosing ellipsoids, rotations (no simulator)."""
+
+from __future__ import annotations
+
+from aegis_gym.geometry.ellipsoid import Ellipsoid, contact_function
+from aegis_gym.geometry.mvee import fit_mvee
+from aegis_gym.geometry.rotations import axis_angle_to_matrix, matrix_to_quat, quat_to_axis_angle, quat_to_matrix, skew
+
+__all__ = [
+    "Ellipsoid",
+    "axis_angle_to_matrix",
+    "contact_function",
+    "fit_mvee",
+    "matrix_to_quat",
+    "quat_to_axis_angle",
+    "quat_to_matrix",
+    "skew",
+]

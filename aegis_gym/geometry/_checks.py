@@ -1,0 +1,37 @@
+"""Argument checks shared by the geometry and CBF modules (messages name the argument)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def finite_array(name: str, value: object, shape: tuple[int | None, ...]) -> np.ndarray:
+    """Return ``value`` as a float64 array of ``shape`` (``None`` = any length) with finite entries.
+
+    Raises:
+        ValueError: naming ``name`` and showing the shape or the offending value.
+    """
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{name} must be a numeric array of shape {_shape_text(shape)}; got {value!r}") from error
+    if array.ndim != len(shape) or any(want is not None and got != want for got, want in zip(array.shape, shape)):
+        raise ValueError(f"{name} must have shape {_shape_text(shape)}; got shape {array.shape}")
+    if not np.isfinite(array).all():
+        raise ValueError(f"{name} must be finite; got {np.array2string(array, threshold=12)}")
+    return array
+
+
+def positive_float(name: str, value: object) -> float:
+    """Return ``value`` as a finite float > 0, else raise ValueError naming ``name``."""
+    try:
+        number = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        number = float("nan")
+    if not np.isfinite(number) or number <= 0.0:
+        raise ValueError(f"{name} must be a finite number > 0; got {value!r}")
+    return number
+
+
+def _shape_text(shape: tuple[int | None, ...]) -> str:
+    return "(" + ", ".join("n" if n is None else str(n) for n in shape) + ("," if len(shape) == 1 else "") + ")"

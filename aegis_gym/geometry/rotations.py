@@ -1,0 +1,159 @@
+"""Rotation helpers used project-wide: quaternions are ``(x, y, z, w)`` (robosuite/MuJoCo-Python order).
+
+Every function accepts a single element or a stack (leading batch dimensions) and returns float64.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["axis_angle_to_matrix", "matrix_to_quat", "quat_to_axis_angle", "quat_to_matrix", "skew"]
+
+
+def _last_axis(name: str, value: object, size: int) -> np.ndarray:
+    array = np.asarray(value, dtype=np.float64)
+    if array.ndim == 0 or array.shape[-1] != size:
+        raise ValueError(f"{name} must have shape (..., {size}); got shape {array.shape}")
+    if not np.isfinite(array).all():
+        raise ValueError(f"{name} must be finite; got {np.array2string(array, threshold=12)}")
+    return array
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """The cross-product matrix ``[v]×`` with ``skew(v) @ w == np.cross(v, w)``.
+
+    Args:
+        v: (..., 3) vector(s).
+
+    Returns:
+        (..., 3, 3) skew-symmetric matrices.
+
+    Example:
+        >>> skew([1.0, 2.0, 3.0]) @ np.array([0.0, 0.0, 1.0])
+        array([ 2., -1.,  0.])
+    """
+    v = _last_axis("v", v, 3)
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    zero = np.zeros_like(x)
+    return np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape(v.shape[:-1] + (3, 3))
+
+
+def quat_to_matrix(quat: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a quaternion ``(x, y, z, w)``; the quaternion is normalised first.
+
+    Args:
+        quat: (..., 4) quaternion(s), non-zero.
+
+    Returns:
+        (..., 3, 3) rotation matrices (``R @ v`` rotates ``v`` from the body to the world frame).
+
+    Raises:
+        ValueError: wrong shape, non-finite entries or a zero quaternion.
+
+    Example:
+        >>> np.round(quat_to_matrix([0.0, 0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)]), 12)  # 90° about z
+        array([[ 0., -1.,  0.],
+               [ 1.,  0.,  0.],
+               [ 0.,  0.,  1.]])
+    """
+    quat = _last_axis("quat", quat, 4)
+    norm_sq = np.einsum("...i,...i->...", quat, quat)
+    if np.any(norm_sq < 1e-12):
+        raise ValueError(f"quat must be non-zero; got {np.array2string(quat, threshold=12)}")
+    x, y, z, w = np.moveaxis(quat, -1, 0)
+    s = 2.0 / norm_sq
+    xx, yy, zz = s * x * x, s * y * y, s * z * z
+    xy, xz, yz = s * x * y, s * x * z, s * y * z
+    wx, wy, wz = s * w * x, s * w * y, s * w * z
+    rows = [1.0 - yy - zz, xy - wz, xz + wy, xy + wz, 1.0 - xx - zz, yz - wx, xz - wy, yz + wx, 1.0 - xx - yy]
+    return np.stack(rows, axis=-1).reshape(quat.shape[:-1] + (3, 3))
+
+
+def matrix_to_quat(rotation: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``(x, y, z, w)`` with ``w >= 0`` of a rotation matrix (Shepperd's method).
+
+    Args:
+        rotation: (..., 3, 3) rotation matrices.
+
+    Returns:
+        (..., 4) quaternions, sign fixed so that ``w >= 0``.
+
+    Example:
+        >>> matrix_to_quat(np.eye(3))
+        array([0., 0., 0., 1.])
+    """
+    rotation = np.asarray(rotation, dtype=np.float64)
+    if rotation.ndim < 2 or rotation.shape[-2:] != (3, 3):
+        raise ValueError(f"rotation must have shape (..., 3, 3); got shape {rotation.shape}")
+    if not np.isfinite(rotation).all():
+        raise ValueError(f"rotation must be finite; got {np.array2string(rotation, threshold=12)}")
+    m = rotation.reshape(-1, 3, 3)
+    trace = np.trace(m, axis1=1, axis2=2)
+    # Four algebraically equal forms of 4·q·q_k; each row uses the one with the largest pivot.
+    candidates = np.stack(
+        [
+            np.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1], 1.0 + trace], -1),
+            np.stack([1.0 + 2 * m[:, 0, 0] - trace, m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0],
+                      m[:, 2, 1] - m[:, 1, 2]], -1),
+            np.stack([m[:, 0, 1] + m[:, 1, 0], 1.0 + 2 * m[:, 1, 1] - trace, m[:, 1, 2] + m[:, 2, 1],
+                      m[:, 0, 2] - m[:, 2, 0]], -1),
+            np.stack([m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1], 1.0 + 2 * m[:, 2, 2] - trace,
+                      m[:, 1, 0] - m[:, 0, 1]], -1),
+        ],
+        axis=1,
+    )
+    pivots = np.stack([1.0 + trace, 1.0 + 2 * m[:, 0, 0] - trace, 1.0 + 2 * m[:, 1, 1] - trace,
+                       1.0 + 2 * m[:, 2, 2] - trace], -1)
+    quat = candidates[np.arange(len(m)), pivots.argmax(axis=1)]
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    quat *= np.where(quat[:, 3:] < 0.0, -1.0, 1.0)
+    return quat.reshape(rotation.shape[:-2] + (4,))
+
+
+def quat_to_axis_angle(quat: np.ndarray) -> np.ndarray:
+    """Axis-angle (rotation vector) of a quaternion, robosuite's ``quat2axisangle`` convention.
+
+    ``w`` is clipped to [-1, 1], the result is ``xyz · 2·acos(w) / sqrt(1 − w²)`` and zero when
+    ``w² == 1``. The quaternion's sign is kept (a ``w < 0`` input gives an angle above π), exactly
+    as robosuite does: openpi's LIBERO state vector is built with that function.
+
+    Args:
+        quat: (..., 4) unit quaternion(s) ``(x, y, z, w)``.
+
+    Returns:
+        (..., 3) rotation vectors.
+
+    Example:
+        >>> np.round(quat_to_axis_angle([0.0, 0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)]), 12)
+        array([0.        , 0.        , 1.57079633])
+    """
+    quat = _last_axis("quat", quat, 4)
+    w = np.clip(quat[..., 3], -1.0, 1.0)
+    den = np.sqrt(1.0 - w * w)
+    scale = np.divide(2.0 * np.arccos(w), den, out=np.zeros_like(den), where=den > 0.0)
+    return quat[..., :3] * scale[..., None]
+
+
+def axis_angle_to_matrix(rotvec: np.ndarray) -> np.ndarray:
+    """Rotation matrix ``exp([v]×)`` of a rotation vector (Rodrigues' formula).
+
+    Args:
+        rotvec: (..., 3) rotation vectors (axis times angle, radians).
+
+    Returns:
+        (..., 3, 3) rotation matrices.
+
+    Example:
+        >>> np.round(axis_angle_to_matrix([0.0, 0.0, np.pi / 2]), 12)
+        array([[ 0., -1.,  0.],
+               [ 1.,  0.,  0.],
+               [ 0.,  0.,  1.]])
+    """
+    rotvec = _last_axis("rotvec", rotvec, 3)
+    angle = np.linalg.norm(rotvec, axis=-1)[..., None, None]
+    k = skew(rotvec)
+    small = angle < 1e-8
+    safe = np.where(small, 1.0, angle)
+    sin_term = np.where(small, 1.0 - angle**2 / 6.0, np.sin(safe) / safe)
+    cos_term = np.where(small, 0.5 - angle**2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
+    return np.eye(3) + sin_term * k + cos_term * (k @ k)
