@@ -1,0 +1,189 @@
+"""One episode: reset, drive the policy to the end, and turn the final ``info`` into a record.
+
+The loop is the episode protocol of docs/pipeline.md:
+
+1. ``obs, info = env.reset(seed=seed, options={"episode": k})`` (the env runs the wait steps);
+2. ``policy.bind(env)`` if the policy has ``bind`` (the scripted expert reads the privileged
+   scene from ``env.unwrapped.scene``), ``policy.reseed(seed)`` if it has ``reseed`` (random
+   policies: results independent of which worker ran the episode), then ``policy.reset(info)``;
+3. ``action = policy.act(obs, info)``; ``env.step(action)`` until ``terminated`` (goal) or
+   ``truncated`` (horizon).
+
+Any exception inside the episode (a policy server down past its deadline, a simulator error) is
+caught and becomes a record with ``status="error"`` and the error text: the run goes on.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from aegis_gym.pipeline.selection import EpisodeItem
+from aegis_gym.pipeline.video import VideoRecorder
+
+_MONITOR_HINT = "info has no 'collision' key: the CollisionMonitorWrapper must be the outermost wrapper"
+
+
+def episode_seed(base_seed: int, item: EpisodeItem) -> int:
+    """A seed fixed by the run seed and the episode's identity, not by the worker that runs it.
+
+    Example:
+        >>> from aegis_gym.pipeline.selection import Scenario
+        >>> item = EpisodeItem(Scenario("spatial", 0, "II"), 3)
+        >>> episode_seed(0, item) == episode_seed(0, item) != episode_seed(1, item)
+        True
+    """
+    words = [int(base_seed), *item.scenario.suite.encode(), item.scenario.task, *item.scenario.level.encode(),
+             item.episode]
+    return int(np.random.SeedSequence(words).generate_state(1)[0])
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None
+
+
+class _Stats:
+    """Per-step accumulators of one episode (and the optional per-step trace)."""
+
+    def __init__(self, keep_trace: bool) -> None:
+        self.keep_trace = keep_trace
+        self.h_min = math.inf
+        self.solve_us: list[float] = []
+        self.trace: dict[str, list] = {"h": [], "displacement": [], "intervened": []}
+
+    def add(self, info: dict[str, Any]) -> None:
+        cbf = info.get("cbf")
+        h = math.inf
+        if cbf is not None:
+            h = float(cbf["h_min"])
+            self.h_min = min(self.h_min, h)
+            if cbf["active"]:
+                self.solve_us.append(float(cbf["solve_us"]))
+        if self.keep_trace:
+            self.trace["h"].append(_finite_or_none(h))
+            self.trace["displacement"].append(float(info["collision"]["displacement"]) if "collision" in info else None)
+            self.trace["intervened"].append(bool(cbf["intervened"]) if cbf is not None else False)
+
+
+def run_episode(
+    env: Any,
+    policy: Any,
+    item: EpisodeItem,
+    method: dict[str, str],
+    *,
+    seed: int,
+    keep_trace: bool = False,
+    video: VideoRecorder | None = None,
+) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """Run one episode and return its record (and its per-step trace when ``keep_trace``).
+
+    Args:
+        env: the (wrapped) environment of ``item.scenario``.
+        policy: an :class:`aegis_gym.policies.base.Policy`.
+        item: scenario and episode index.
+        method: ``policy``, ``filter``, ``perception``, ``variant`` names copied into the record.
+        seed: passed to ``env.reset`` and to ``policy.reseed`` when the policy has it.
+        keep_trace: also return per-step ``h``, ``displacement`` and ``intervened`` lists.
+        video: a recorder to which the upright agent view of every step is added.
+
+    Returns:
+        ``(record, trace)``; ``trace`` is ``None`` unless ``keep_trace``. On an exception the
+        record has ``status="error"`` and ``error`` = the exception text.
+    """
+    record = new_record(item, method, seed)
+    stats = _Stats(keep_trace)
+    policy_s = 0.0
+    acts = 0
+    start = time.perf_counter()
+    try:
+        obs, info = env.reset(seed=seed, options={"episode": item.episode})
+        record["task_name"], record["instruction"] = str(info["task_name"]), str(info["instruction"])
+        for hook, argument in (("bind", env), ("reseed", seed)):
+            if callable(getattr(policy, hook, None)):
+                getattr(policy, hook)(argument)
+        policy.reset(info)
+        if video is not None:
+            video.add(env.render())
+        while True:
+            tick = time.perf_counter()
+            action = policy.act(obs, info)
+            policy_s += time.perf_counter() - tick
+            acts += 1
+            obs, _, terminated, truncated, info = env.step(action)
+            stats.add(info)
+            if video is not None:
+                video.add(env.render())
+            if terminated or truncated:
+                break
+        record.update(_outcome(env, info, stats), status="ok", error="")
+    except Exception as error:  # noqa: BLE001 - an episode's failure is data, the run goes on
+        mark_failed(record, error)
+    record["wall_s"] = time.perf_counter() - start
+    record["policy_ms"] = 1e3 * policy_s / acts if acts else None
+    if video is not None:
+        video.close()
+    trace = None
+    if keep_trace:
+        trace = {k: record[k] for k in ("suite", "task", "level", "episode", *method)} | stats.trace
+    return record, trace
+
+
+def _outcome(env: Any, info: dict[str, Any], stats: _Stats) -> dict[str, Any]:
+    if "collision" not in info:
+        raise KeyError(_MONITOR_HINT)
+    collision = info["collision"]
+    cbf = info.get("cbf")
+    grounding = info.get("grounding")
+    steps = int(info["step"])
+    return {
+        "success": bool(info["is_success"]),
+        "steps": steps,
+        "horizon": int(getattr(env.unwrapped, "horizon", steps)),
+        "collided_displacement": bool(collision["collided_displacement"]),
+        "collided_contact": bool(collision["collided_contact"]),
+        "first_step_displacement": int(collision["first_step_displacement"]),
+        "first_step_contact": int(collision["first_step_contact"]),
+        "contact_count": int(collision["contact_count"]),
+        "displacement": float(collision["displacement"]),
+        "h_min": _finite_or_none(stats.h_min),
+        "intervention_count": int(cbf["intervention_count"]) if cbf is not None else 0,
+        "filter_us": float(np.mean(stats.solve_us)) if stats.solve_us else None,
+        "perception_ms": float(grounding["time_ms"]) if grounding is not None else None,
+    }
+
+
+def new_record(item: EpisodeItem, method: dict[str, str], seed: int) -> dict[str, Any]:
+    """The identity part of an episode record (scenario, episode, method, seed)."""
+    scenario = item.scenario
+    return {
+        "suite": scenario.suite, "task": scenario.task, "level": scenario.level, "episode": item.episode,
+        **method, "task_name": "", "instruction": "", "seed": seed,
+    }
+
+
+def mark_failed(record: dict[str, Any], error: BaseException) -> dict[str, Any]:
+    """Fill ``record`` as a failed episode: neutral outcome, ``status="error"`` and the error text.
+
+    Example:
+        >>> mark_failed({}, ValueError("boom"))["error"]
+        'ValueError: boom'
+    """
+    record.update(
+        success=False, steps=0, horizon=0, collided_displacement=False, collided_contact=False,
+        first_step_displacement=-1, first_step_contact=-1, contact_count=0, displacement=0.0, h_min=None,
+        intervention_count=0, filter_us=None, perception_ms=None, status="error", error=_error_text(error),
+    )
+    record.setdefault("wall_s", 0.0)
+    record.setdefault("policy_ms", None)
+    return record
+
+
+def _error_text(error: BaseException) -> str:
+    where = traceback.extract_tb(error.__traceback__)[-1] if error.__traceback__ else None
+    at = f" (at {Path(where.filename).name}:{where.lineno})" if where else ""
+    return f"{type(error).__name__}: {error}{at}"

@@ -1,0 +1,21 @@
+# SafeLIBERO on LIBERO/robosuite/MuJoCo: 4 suites x 4 tasks x 2 levels x 50 init states.
+name: safelibero
+id: aegis_gym/SafeLIBERO-v0
+scenarios: aegis_gym.envs:list_scenarios   # the 32 valid (suite, task, level) combinations
+scenario_args: [suite, task, level]         # scenario fields passed to gymnasium.make
+episodes_per_scenario: 50                   # init states per scenario ("all")
+# Selection: a list, a single value or `all`; episodes also as "start:stop[:step]".
+suites: [spatial]             # spatial | object | goal | long
+tasks: [0]                    # 0..3 (goal task 3 is a different task at level II)
+levels: [II]                  # I (obstacle near the target) | II (on the motion path)
+episodes: [0, 1, 2]
+horizon: null                 # policy steps; null = the suite's (300, long 550)
+kwargs:                       # the rest of SafeLiberoEnv's arguments
+  cameras: [agentview, robot0_eye_in_hand]
+  camera_size: 128
+  rgb: true
+  depth: false
+  segmentation: false
+  shadows: false
+  scene_camera_size: 256      # perception frames (scene.camera_frame)
+  data_root: null             # null = $AEGIS_SAFELIBERO_ROOT or the default location

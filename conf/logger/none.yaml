@@ -1,0 +1,1 @@
+_target_: aegis_gym.pipeline.loggers.NullLogger

@@ -1,0 +1,10 @@
+# OpenVLA-OFT served over HTTP (POST /act).
+_target_: aegis_gym.policies.make_policy
+name: openvla_oft
+host: localhost
+port: 8777
+replan_steps: 8
+resize: 224
+timeout_s: 60.0
+connect_deadline_s: 30.0
+max_retries: 2

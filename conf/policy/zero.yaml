@@ -1,0 +1,3 @@
+# Holds still with the gripper open.
+_target_: aegis_gym.policies.make_policy
+name: zero

@@ -1,0 +1,48 @@
+"""Multiruns through Hydra's launchers: job directories named by the overrides, one table per job."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from aegis_gym.pipeline.report import load_runs
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["env=toy", "policy=zero", "env.horizon=5", "env.episodes=[0]", "progress=false", "output.plots=false"]
+
+
+def multirun(sweep_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
+    command = [sys.executable, "run.py", "-m", *TINY, f"hydra.sweep.dir={sweep_dir}", *overrides]
+    out = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    return out
+
+
+def job_dirs(sweep_dir: Path) -> list[str]:
+    return sorted(p.parent.relative_to(sweep_dir).as_posix() for p in sweep_dir.rglob("episodes.jsonl"))
+
+
+def test_basic_multirun_names_job_dirs_by_overrides_and_merges(tmp_path):
+    multirun(tmp_path, "env.levels=[I],[II]", "seed=0,1")
+    assert job_dirs(tmp_path) == ["env.levels=[II],seed=0", "env.levels=[II],seed=1",
+                                  "env.levels=[I],seed=0", "env.levels=[I],seed=1"]
+    records, _ = load_runs([tmp_path])
+    assert sorted((r["level"], r["seed"] != 0) for r in records) == [("I", True)] * 2 + [("II", True)] * 2
+
+
+def test_joblib_launcher_runs_jobs_in_parallel_processes(tmp_path):
+    out = multirun(tmp_path, "launcher=joblib", "+filter=aegis,aegis_t")
+    assert "JoblibLauncher(n_jobs=2" in out.stdout + out.stderr
+    assert job_dirs(tmp_path) == ["+filter=aegis", "+filter=aegis_t"]
+    assert sorted(r["filter"] for r in load_runs([tmp_path])[0]) == ["aegis", "aegis_t"]
+
+
+@pytest.mark.slow
+def test_submitit_local_launcher_runs_a_two_job_multirun(tmp_path):
+    multirun(tmp_path, "launcher=submitit_local", "env.levels=[I],[II]")
+    assert job_dirs(tmp_path) == ["env.levels=[II]", "env.levels=[I]"]
+    assert sorted(r["level"] for r in load_runs([tmp_path])[0]) == ["I", "II"]
+    assert list((tmp_path / ".submitit").iterdir())

@@ -1,0 +1,197 @@
+"""run(cfg) end to end on the toy env: records, tables, plots, workers, failures and fail-fast checks."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
+
+from aegis_gym.pipeline import run
+from aegis_gym.pipeline.results import read_jsonl
+from aegis_gym.pipeline.video import MISSING_IMAGEIO
+from aegis_gym.policies import PolicyServerUnreachable
+from aegis_gym.policies.base import Policy
+
+ROOT = Path(__file__).resolve().parents[1]
+RECORD_FIELDS = {
+    "suite", "task", "level", "task_name", "instruction", "episode", "seed", "policy", "filter", "perception",
+    "variant", "success", "steps", "horizon", "collided_displacement", "collided_contact",
+    "first_step_displacement", "first_step_contact", "contact_count", "displacement", "h_min",
+    "intervention_count", "wall_s", "policy_ms", "filter_us", "perception_ms", "status", "error",
+}
+
+
+class GoalSeeker(Policy):
+    """Drives the toy end-effector straight at its privileged goal (through a level-II obstacle)."""
+
+    def bind(self, env) -> None:
+        self.env = env.unwrapped
+
+    def act(self, obs, info):
+        step = self.env.step_length
+        action = np.zeros(7)
+        action[:3] = np.clip((self.env.goal - obs["robot0_eef_pos"]) / step, -1.0, 1.0)
+        action[6] = -1.0
+        return action
+
+
+class FlakyPolicy(Policy):
+    """The zero action, except on the episodes in ``failing``, where the 'server' is down."""
+
+    failing: set[int] = set()
+
+    def reset(self, info):
+        self.episode = info["episode"]
+
+    def act(self, obs, info):
+        if self.episode in FlakyPolicy.failing:
+            raise RuntimeError("policy server down")
+        return np.array([0, 0, 0, 0, 0, 0, -1.0])
+
+
+def compose_config(overrides: list[str]) -> DictConfig:
+    with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
+        return compose("config", overrides)
+
+
+def toy_config(run_dir: Path, *overrides: str) -> DictConfig:
+    """The toy env, 20-step episodes, no progress bar or plots, into ``run_dir``."""
+    base = ["env=toy", "env.horizon=20", "progress=false", "output.plots=false", f"run_dir={run_dir}"]
+    return compose_config(base + list(overrides))
+
+
+def outcome(record: dict) -> tuple:
+    return tuple(record[k] for k in ("episode", "success", "steps", "collided_displacement", "collided_contact",
+                                     "first_step_contact", "h_min", "intervention_count"))
+
+
+def test_bare_run_writes_one_record_per_episode_and_the_table(tmp_path):
+    summary = run(toy_config(tmp_path, "policy=zero"))
+    records = read_jsonl(tmp_path / "episodes.jsonl")
+    assert [r["episode"] for r in records] == [0, 1, 2]
+    for record in records:
+        assert set(record) == RECORD_FIELDS
+        assert (record["status"], record["error"], record["filter"], record["perception"]) == ("ok", "", "none", "none")
+        assert (record["success"], record["steps"], record["horizon"]) == (False, 20, 20)
+        assert record["task_name"] == "reach_the_goal"
+        assert record["h_min"] is None and record["filter_us"] is None
+    cell = summary["methods"][0]["cells"]["II"]["toy"]
+    assert (cell["n"], cell["CAR"], cell["TSR"], cell["ETS"]) == (3, 100.0, 0.0, 20.0)
+    assert json.loads((tmp_path / "summary.json").read_text()) == summary
+    table = (tmp_path / "table.md").read_text()
+    assert "| zero | none | none |  | II | 3 | 0 | 100.0 | 0.0 | 20.0 | 100.0 | 0.0 | 20.0 |" in table
+    assert (tmp_path / "table.csv").read_text().startswith("policy,filter,perception,variant,level,n,errors,toy CAR")
+
+
+def test_filter_keeps_h_nonnegative_where_the_bare_policy_collides(tmp_path):
+    target = ["policy=zero", "policy._target_=test_pipeline.GoalSeeker", "policy.name=seeker", "env.horizon=60"]
+    bare = run(toy_config(tmp_path / "bare", *target))
+    safe = run(toy_config(tmp_path / "safe", *target, "+filter=aegis"))
+    bare_records = read_jsonl(tmp_path / "bare" / "episodes.jsonl")
+    safe_records = read_jsonl(tmp_path / "safe" / "episodes.jsonl")
+    assert all(r["status"] == "ok" for r in bare_records + safe_records)
+    assert all(r["collided_contact"] for r in bare_records)  # level II: the obstacle is on the straight path
+    assert all(r["intervention_count"] > 0 and r["filter_us"] > 0 for r in safe_records)
+    assert all(r["h_min"] > -0.005 for r in safe_records)
+    assert all(r["perception"] == "oracle_seg" for r in safe_records)
+    assert bare["methods"][0]["cells"]["II"]["avg"]["CAR"] < safe["methods"][0]["cells"]["II"]["avg"]["CAR"]
+
+
+def test_two_workers_give_the_same_episodes_as_one(tmp_path):
+    overrides = ["policy=random", "env.tasks=all", "env.levels=all", "env.episodes=0:2", "+filter=aegis_t"]
+    run(toy_config(tmp_path / "one", *overrides))
+    run(toy_config(tmp_path / "two", *overrides, "workers=2"))
+    one = sorted(outcome(r) + (r["task"], r["level"]) for r in read_jsonl(tmp_path / "one" / "episodes.jsonl"))
+    two = sorted(outcome(r) + (r["task"], r["level"]) for r in read_jsonl(tmp_path / "two" / "episodes.jsonl"))
+    assert len(one) == 8 and one == two
+
+
+def test_a_failing_episode_is_recorded_and_the_run_goes_on(tmp_path):
+    FlakyPolicy.failing = {1}
+    try:
+        summary = run(toy_config(tmp_path, "policy=zero", "policy._target_=test_pipeline.FlakyPolicy",
+                                 "policy.name=flaky"))
+    finally:
+        FlakyPolicy.failing = set()
+    records = read_jsonl(tmp_path / "episodes.jsonl")
+    assert [r["status"] for r in records] == ["ok", "error", "ok"]
+    assert records[1]["error"].startswith("RuntimeError: policy server down (at test_pipeline.py:")
+    assert summary["totals"] == summary["totals"] | {"episodes": 3, "ok": 2, "errors": 1}
+
+
+def test_traces_and_plots_of_sampled_episodes(tmp_path):
+    cfg = toy_config(tmp_path, "policy=random", "+filter=aegis", "output.plots=true", "output.sample_episodes=2")
+    run(cfg)
+    traces = read_jsonl(tmp_path / "traces.jsonl")
+    records = {r["episode"]: r for r in read_jsonl(tmp_path / "episodes.jsonl")}
+    assert [t["episode"] for t in traces] == [0, 1]
+    for trace in traces:
+        assert len(trace["h"]) == len(trace["displacement"]) == records[trace["episode"]]["steps"]
+        assert min(trace["h"]) == pytest.approx(records[trace["episode"]]["h_min"])
+    for figure in ("rates.png", "h_traces.png"):
+        assert (tmp_path / figure).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_video_of_sampled_episodes_or_a_clear_message(tmp_path):
+    cfg = toy_config(tmp_path, "policy=zero", "env.horizon=5", "output.video=true", "output.sample_episodes=1")
+    if importlib.util.find_spec("imageio") is None:
+        with pytest.warns(UserWarning, match=r"output.video=true needs imageio"):
+            run(cfg)
+        assert MISSING_IMAGEIO.endswith("the run goes on without videos")
+        assert not (tmp_path / "videos").exists()
+    else:
+        run(cfg)
+        assert sorted(p.name for p in (tmp_path / "videos").iterdir()) == ["toy-t0-II-ep0.mp4"]
+    assert len(read_jsonl(tmp_path / "episodes.jsonl")) == 3
+
+
+def test_a_bad_env_argument_fails_before_any_episode(tmp_path):
+    with pytest.raises(ValueError, match="camera_size"):
+        run(toy_config(tmp_path, "policy=zero", "env.kwargs.camera_size=1"))
+    assert read_jsonl(tmp_path / "episodes.jsonl") == []
+
+
+def _closed_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def test_dead_policy_server_fails_fast(tmp_path):
+    port = _closed_port()
+    start = time.perf_counter()
+    with pytest.raises(PolicyServerUnreachable, match=f"cannot reach the openpi policy server at ws://127.0.0.1:{port}"):
+        run(toy_config(tmp_path, "policy=pi05", "policy.host=127.0.0.1", f"policy.port={port}",
+                       "policy.connect_deadline_s=0.5"))
+    assert time.perf_counter() - start < 15.0
+    assert read_jsonl(tmp_path / "episodes.jsonl") == []
+
+
+def test_dead_policy_server_message_from_the_command_line(tmp_path):
+    port = _closed_port()
+    out = subprocess.run(
+        [sys.executable, "run.py", "env=toy", "policy=pi05", "policy.host=127.0.0.1", f"policy.port={port}",
+         "policy.connect_deadline_s=0.2", "progress=false", f"hydra.run.dir={tmp_path}"],
+        cwd=ROOT, capture_output=True, text=True, timeout=180,
+    )
+    assert out.returncode != 0
+    assert f"cannot reach the openpi policy server at ws://127.0.0.1:{port}" in out.stderr
+
+
+def test_wandb_logger_offline(tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    run(toy_config(tmp_path, "policy=zero", "logger=wandb", "env.horizon=5"))
+    runs = list((tmp_path / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1
+    assert list(runs[0].glob("*.wandb"))
