@@ -16,9 +16,9 @@ import base64
 import io
 import os
 import re
-import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from time import perf_counter, sleep
 from typing import Any
 
 import numpy as np
@@ -194,7 +194,7 @@ def build_prompt(instruction: str, preferred_names: Sequence[str] = ()) -> str:
 _BOX = re.compile(r"<\|begin_of_box\|>(.*?)(?:<\|end_of_box\|>|$)", re.S)
 _THINK = re.compile(r"<think>.*?(?:</think>|$)", re.S)
 _LEAD_IN = re.compile(
-    r"^(?:the\s+)?(?:final\s+)?(?:answer|obstacle|object)\b[^:\n]*?(?:\bis\b|\bwould be\b|:)\s*(.+)$", re.I
+    r"^(?:the\s+)?(?:[a-z]+\s+){0,3}?(?:answer|obstacle|object)\b[^:\n]*?(?:\bis\b|\bwould be\b|:)\s*(.+)$", re.I
 )
 _ARTICLE = re.compile(r"^(?:the|a|an)\s+", re.I)
 
@@ -389,7 +389,7 @@ class VLMClient:
         up to ``max_retries`` times with exponential backoff, and a failure or an answer that
         names nothing usable returns ``status="fallback"`` with the reason.
         """
-        start = time.perf_counter()
+        start = perf_counter()
         content = [
             {"type": "text", "text": build_prompt(instruction, preferred_names)},
             {"type": "image_url", "image_url": {"url": encode_image(rgb, self.image_format)}},
@@ -398,17 +398,17 @@ class VLMClient:
         reason = ""
         for attempt in range(self.max_retries + 1):
             if attempt:
-                time.sleep(self.backoff_s * 2 ** (attempt - 1))
+                sleep(self.backoff_s * 2 ** (attempt - 1))
             text, reason, retryable = self._post_once(body)
             if text is not None:
-                elapsed = (time.perf_counter() - start) * 1e3
+                elapsed = (perf_counter() - start) * 1e3
                 name = parse_answer(text, preferred_names)
                 if not name:
                     return Identification("", "fallback", f"unusable answer {text[:120]!r}", text, attempt + 1, elapsed)
                 return Identification(name, "ok", "", text, attempt + 1, elapsed)
             if not retryable:
                 break
-        elapsed = (time.perf_counter() - start) * 1e3
+        elapsed = (perf_counter() - start) * 1e3
         return Identification("", "fallback", reason, "", attempt + 1, elapsed)
 
     def check(self) -> None:
