@@ -276,6 +276,7 @@ class SafeLiberoEnv(gym.Env):
                 sim_env.step(WAIT_ACTION)
         finally:
             self._set_camera_observables(True)
+        scene.make_render_context_current()
         sim_env._update_observables(force=True)
         raw = sim_env._get_observations(force_update=True)
         self._episode = int(episode)
@@ -286,6 +287,7 @@ class SafeLiberoEnv(gym.Env):
 
     def step(self, action):
         action = self._check_action(action)
+        self._scene.make_render_context_current()
         raw, _, _, _ = self._sim_env.step(action)
         self._steps += 1
         success = bool(self._sim_env._check_success())
@@ -403,6 +405,13 @@ class SafeLiberoScene:
                     best, best_dist = name, dist
         self._active = best
 
+    def make_render_context_current(self) -> None:
+        """Bind this env's GL context: robosuite renders into whichever context is current, so with
+        several envs in one process (or one closed) frames would otherwise come from the wrong one."""
+        context = self.sim._render_context_offscreen
+        if context is not None:
+            context.gl_ctx.make_current()
+
     def body_position(self, name: str) -> np.ndarray:
         return np.array(self.sim.data.xpos[self._root_body[name]], dtype=np.float64)
 
@@ -447,6 +456,7 @@ class SafeLiberoScene:
         if not self._env.offscreen:
             raise RuntimeError("this env was built with offscreen=False and cannot render camera frames")
         h, w = self._env.scene_camera_shape
+        self.make_render_context_current()
         seg_img = None
         if segmentation:
             seg_raw, depth_raw = self.sim.render(width=w, height=h, camera_name=camera, depth=True, segmentation=True)
