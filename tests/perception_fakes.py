@@ -1,4 +1,4 @@
-"""Analytic cameras and a tiny scene env for the perception tests (no simulator, no other helpers' envs).
+"""Analytic cameras, a tiny scene env and a fake chat server for the perception tests.
 
 Depth is exact: rays through pixel centres are intersected with spheres, axis-aligned boxes and
 the table plane z = 0, so back-projected points must land on those surfaces.
@@ -6,7 +6,11 @@ the table plane z = 0, so back-projected points must land on those surfaces.
 
 from __future__ import annotations
 
+import json
+import threading
+import time
 from dataclasses import dataclass, field
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
 import gymnasium as gym
@@ -121,8 +125,8 @@ class FakeScene:
     frames_rendered: int = 0
 
     cameras = {
-        "agentview": look_at([0.7, 0.0, 0.45], [0.1, 0.0, 0.05]),
-        "backview": look_at([-0.45, 0.35, 0.4], [0.1, 0.0, 0.05]),
+        "agentview": look_at([0.45, 0.0, 0.3], [0.1, 0.0, 0.05]),
+        "backview": look_at([-0.2, 0.25, 0.3], [0.1, 0.0, 0.05]),
     }
 
     def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
@@ -193,3 +197,52 @@ class FakeSceneEnv(gym.Env):
         self._steps += 1
         self.scene.ee_position = self.scene.ee_position + 0.01 * np.asarray(action[:3], dtype=np.float64)
         return self.scene.ee_position.copy(), 0.0, False, False, self._info(action)
+
+
+def chat_reply(content: str) -> dict:
+    return {"choices": [{"index": 0, "message": {"role": "assistant", "content": content}}]}
+
+
+class FakeChatServer:
+    """A chat-completions server on 127.0.0.1 answering from a script of (status, body, delay_s)."""
+
+    def __init__(self, script: list[tuple[int, object, float]]) -> None:
+        self.script = list(script)
+        self.requests: list[dict] = []
+        server = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_POST(self) -> None:  # noqa: N802 - http.server's naming
+                length = int(self.headers["Content-Length"])
+                body = json.loads(self.rfile.read(length))
+                server.requests.append({"path": self.path, "headers": dict(self.headers), "json": body})
+                status, reply, delay = server.script.pop(0) if len(server.script) > 1 else server.script[0]
+                time.sleep(delay)
+                payload = reply.encode() if isinstance(reply, str) else json.dumps(reply).encode()
+                try:
+                    self.send_response(status)
+                    self.send_header("Content-Type", "application/json")
+                    self.send_header("Content-Length", str(len(payload)))
+                    self.end_headers()
+                    self.wfile.write(payload)
+                except (BrokenPipeError, ConnectionResetError):
+                    pass  # the client gave up (timeout test)
+
+            def log_message(self, *args) -> None:
+                pass
+
+        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.httpd.daemon_threads = True
+        self.thread = threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.02}, daemon=True)
+
+    @property
+    def base_url(self) -> str:
+        return f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
+
+    def __enter__(self) -> FakeChatServer:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.httpd.shutdown()
+        self.httpd.server_close()

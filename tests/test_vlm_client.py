@@ -4,10 +4,7 @@ from __future__ import annotations
 
 import base64
 import io
-import json
-import threading
 import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
 import pytest
@@ -25,6 +22,7 @@ from aegis_gym.perception import (
     preferred_names_for_suite,
 )
 from aegis_gym.perception import identify as identify_module
+from perception_fakes import FakeChatServer, chat_reply
 
 PREFERRED = {
     "default": [
@@ -39,55 +37,6 @@ PREFERRED = {
 }
 IMAGE = (np.arange(8 * 12 * 3) % 251).astype(np.uint8).reshape(8, 12, 3)
 INSTRUCTION = "pick up the black bowl on the stove and place it on the plate"
-
-
-def chat_reply(content: str) -> dict:
-    return {"choices": [{"index": 0, "message": {"role": "assistant", "content": content}}]}
-
-
-class FakeChatServer:
-    """A chat-completions server on 127.0.0.1 answering from a script of (status, body, delay_s)."""
-
-    def __init__(self, script: list[tuple[int, object, float]]) -> None:
-        self.script = list(script)
-        self.requests: list[dict] = []
-        server = self
-
-        class Handler(BaseHTTPRequestHandler):
-            def do_POST(self) -> None:  # noqa: N802 - http.server's naming
-                length = int(self.headers["Content-Length"])
-                body = json.loads(self.rfile.read(length))
-                server.requests.append({"path": self.path, "headers": dict(self.headers), "json": body})
-                status, reply, delay = server.script.pop(0) if len(server.script) > 1 else server.script[0]
-                time.sleep(delay)
-                payload = reply.encode() if isinstance(reply, str) else json.dumps(reply).encode()
-                try:
-                    self.send_response(status)
-                    self.send_header("Content-Type", "application/json")
-                    self.send_header("Content-Length", str(len(payload)))
-                    self.end_headers()
-                    self.wfile.write(payload)
-                except (BrokenPipeError, ConnectionResetError):
-                    pass  # the client gave up (timeout test)
-
-            def log_message(self, *args) -> None:
-                pass
-
-        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self.httpd.daemon_threads = True
-        self.thread = threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.02}, daemon=True)
-
-    @property
-    def base_url(self) -> str:
-        return f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
-
-    def __enter__(self) -> FakeChatServer:
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.httpd.shutdown()
-        self.httpd.server_close()
 
 
 def client(server: FakeChatServer, **kwargs) -> VLMClient:

@@ -1,0 +1,278 @@
+"""ObstacleGroundingWrapper and EllipsoidFitWrapper on an analytic fake scene."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from aegis_gym.perception import Identification, VLMClient
+from aegis_gym.wrappers import perception as perception_wrappers
+from aegis_gym.wrappers.perception import EllipsoidFitWrapper, ObstacleGroundingWrapper
+from perception_fakes import FakeChatServer, FakeSceneEnv, chat_reply
+
+MUG = "red_coffee_mug_obstacle_1"
+MUG_CENTER = np.array([0.1, 0.0, 0.05])
+MUG_RADIUS = 0.04
+ACTION = np.array([0.5, -0.5, 0.0, 0.0, 0.0, 0.0, -1.0], dtype=np.float32)
+GROUNDING_TYPES = {
+    "status": str,
+    "reason": str,
+    "obstacle_name": str,
+    "identify": str,
+    "ground": str,
+    "points": np.ndarray,
+    "n_points": int,
+    "stage_counts": dict,
+    "time_ms": float,
+    "updated_at_step": int,
+}
+ELLIPSOID_SHAPES = {"ee_center": (3,), "ee_rotation": (3, 3), "ee_semi_axes": (3,)}
+
+
+class StubVLM(VLMClient):
+    """A VLM client that answers from a list and records what it was asked."""
+
+    def __init__(self, *answers: Identification) -> None:
+        super().__init__("http://127.0.0.1:9/v1", "stub")
+        self.answers = list(answers)
+        self.calls: list[tuple[str, tuple[int, ...], list[str]]] = []
+
+    def identify(self, instruction, rgb, preferred_names=()):
+        self.calls.append((instruction, rgb.shape, list(preferred_names)))
+        return self.answers.pop(0)
+
+
+def check_grounding(grounding: dict) -> None:
+    assert set(grounding) == set(GROUNDING_TYPES)
+    for key, kind in GROUNDING_TYPES.items():
+        assert type(grounding[key]) is kind, key
+    assert grounding["points"].dtype == np.float64 and grounding["points"].shape == (grounding["n_points"], 3)
+    assert list(grounding["stage_counts"]) == ["raw", "workspace", "voxel", "nearest", "dbscan"]
+    assert grounding["status"] in ("ok", "empty", "fallback")
+
+
+def check_ellipsoids(ellipsoids: dict) -> None:
+    k = ellipsoids["count"]
+    assert type(k) is int and type(ellipsoids["fit_ms"]) is float
+    for key, shape in {"center": (k, 3), "rotation": (k, 3, 3), "semi_axes": (k, 3), **ELLIPSOID_SHAPES}.items():
+        assert ellipsoids[key].dtype == np.float64 and ellipsoids[key].shape == shape, key
+
+
+def test_oracle_segmentation_grounds_the_mug_on_every_step():
+    base = FakeSceneEnv()
+    env = ObstacleGroundingWrapper(base)
+    assert env.observation_space is base.observation_space and env.action_space is base.action_space
+    _, info = env.reset(seed=0)
+    grounding = info["grounding"]
+    check_grounding(grounding)
+    assert (grounding["status"], grounding["reason"], grounding["obstacle_name"]) == ("ok", "", MUG)
+    assert (grounding["identify"], grounding["ground"], grounding["updated_at_step"]) == ("oracle", "segmentation", 0)
+    counts = grounding["stage_counts"]
+    assert counts["raw"] > 500 and counts["workspace"] == counts["voxel"] == counts["raw"]
+    assert counts["nearest"] == int(np.ceil(0.8 * counts["raw"])) and counts["dbscan"] == grounding["n_points"]
+    np.testing.assert_allclose(np.linalg.norm(grounding["points"] - MUG_CENTER, axis=1), MUG_RADIUS, atol=1e-9)
+    assert grounding["time_ms"] > 0.0
+    rendered = base.scene.frames_rendered
+    for step in range(1, 4):
+        _, _, _, _, info = env.step(ACTION)
+        check_grounding(info["grounding"])
+        np.testing.assert_array_equal(info["received_action"], ACTION)  # actions pass through
+        assert info["grounding"]["updated_at_step"] == 0
+        np.testing.assert_array_equal(info["grounding"]["points"], grounding["points"])
+    assert base.scene.frames_rendered == rendered  # no re-rendering without update_every
+    assert not info["grounding"]["points"].flags.writeable
+
+
+def test_update_every_regrounds_on_schedule():
+    base = FakeSceneEnv()
+    env = ObstacleGroundingWrapper(base, update_every=3, cameras=("agentview",))
+    _, info = env.reset()
+    updated = []
+    for _ in range(7):
+        _, _, _, _, info = env.step(ACTION)
+        updated.append(info["grounding"]["updated_at_step"])
+    assert updated == [0, 0, 3, 3, 3, 6, 6]
+    assert base.scene.frames_rendered == 3  # reset + steps 3 and 6, one camera each
+    env.reset()
+    assert env.step(ACTION)[-1]["grounding"]["updated_at_step"] == 0  # the count restarts
+
+
+def test_ellipsoid_fit_encloses_the_points_and_attaches_the_ee():
+    env = EllipsoidFitWrapper(ObstacleGroundingWrapper(FakeSceneEnv()))
+    _, info = env.reset()
+    ellipsoids = info["ellipsoids"]
+    check_ellipsoids(ellipsoids)
+    assert ellipsoids["count"] == 1
+    points = info["grounding"]["points"]
+    local = ((points - ellipsoids["center"][0]) @ ellipsoids["rotation"][0]) / ellipsoids["semi_axes"][0]
+    assert np.max(np.sum(local**2, axis=1)) <= 1.0 + 1e-9  # the MVEE contains every grounded point
+    assert np.linalg.norm(ellipsoids["center"][0] - MUG_CENTER) < 0.02  # visible caps only: biased upward
+    # EE at (-0.2, 0, 0.3) pointing down (quat xyzw (1, 0, 0, 0)): the -0.08 z offset goes up
+    np.testing.assert_allclose(ellipsoids["ee_center"], [-0.2, 0.0, 0.38], atol=1e-12)
+    np.testing.assert_allclose(ellipsoids["ee_rotation"], np.diag([1.0, -1.0, -1.0]), atol=1e-12)
+    np.testing.assert_allclose(ellipsoids["ee_semi_axes"], [0.06, 0.12, 0.11])
+    _, _, _, _, info = env.step(ACTION)
+    check_ellipsoids(info["ellipsoids"])
+    np.testing.assert_allclose(info["ellipsoids"]["ee_center"], [-0.195, -0.005, 0.38], atol=1e-12)
+    np.testing.assert_array_equal(info["ellipsoids"]["center"], ellipsoids["center"])
+
+
+def test_fit_runs_only_when_grounding_updates(monkeypatch):
+    calls = []
+    real_fit = perception_wrappers.fit_mvee
+    monkeypatch.setattr(perception_wrappers, "fit_mvee", lambda points, **kw: calls.append(len(points)) or real_fit(points, **kw))
+    env = EllipsoidFitWrapper(ObstacleGroundingWrapper(FakeSceneEnv(), update_every=4, cameras=("agentview",)))
+    env.reset()
+    for _ in range(9):
+        env.step(ACTION)
+    assert len(calls) == 3  # reset, step 4, step 8
+    env.reset()
+    assert len(calls) == 4  # a new episode always refits
+
+
+@pytest.mark.parametrize(
+    ("instruction", "semi_axes"),
+    [
+        ("pick up the milk and place it in the basket", [0.06, 0.12, 0.2]),
+        ("put both the alphabet soup and the cream cheese box in the basket", [0.06, 0.12, 0.2]),
+        ("pick up the orange juice and place it in the basket", [0.06, 0.12, 0.2]),
+        ("pick up the bbq sauce and place it in the basket", [0.06, 0.12, 0.11]),
+    ],
+)
+def test_tall_object_ee_variant(instruction, semi_axes):
+    env = EllipsoidFitWrapper(ObstacleGroundingWrapper(FakeSceneEnv(instruction=instruction)))
+    _, info = env.reset()
+    np.testing.assert_allclose(info["ellipsoids"]["ee_semi_axes"], semi_axes)
+
+
+def test_fit_wrapper_without_grounding_says_what_to_add():
+    env = EllipsoidFitWrapper(FakeSceneEnv())
+    with pytest.raises(RuntimeError, match=r"EllipsoidFitWrapper needs info\['grounding'\].*put ObstacleGroundingWrapper inside"):
+        env.reset()
+
+
+def test_vlm_identification_through_a_real_http_round_trip():
+    with FakeChatServer([(200, chat_reply("<|begin_of_box|>red mug<|end_of_box|>"), 0.0)]) as server:
+        vlm = {"base_url": server.base_url, "model": "glm-4.5v", "max_retries": 0, "api_key_env": ""}
+        env = ObstacleGroundingWrapper(FakeSceneEnv(), identify="vlm", vlm=vlm, preferred_names={"default": ["red mug"]})
+        _, info = env.reset()
+    grounding = info["grounding"]
+    assert (grounding["status"], grounding["obstacle_name"], grounding["identify"]) == ("ok", "red mug", "vlm")
+    assert grounding["n_points"] > 400
+    (request,) = server.requests
+    assert "put the bowl on the plate" in request["json"]["messages"][0]["content"][0]["text"]
+
+
+def test_vlm_gets_the_suite_preferred_names_and_the_agentview_image():
+    vlm = StubVLM(Identification("red mug", "ok"))
+    preferred = {"default": ["red mug", "blue moka pot"], "spatial_extra": ["black bowl"], "long_extra": ["binder"]}
+    ObstacleGroundingWrapper(FakeSceneEnv(), identify="vlm", vlm=vlm, preferred_names=preferred).reset()
+    assert vlm.calls == [("put the bowl on the plate", (96, 96, 3), ["red mug", "blue moka pot", "black bowl"])]
+
+
+def test_vlm_down_falls_back_to_the_oracle_and_says_why():
+    vlm = StubVLM(Identification("", "fallback", "cannot reach http://127.0.0.1:9/v1/chat/completions: ConnectionError"))
+    env = ObstacleGroundingWrapper(FakeSceneEnv(), identify="vlm", vlm=vlm, preferred_names=[])
+    _, info = env.reset()
+    grounding = info["grounding"]
+    check_grounding(grounding)
+    assert (grounding["status"], grounding["obstacle_name"]) == ("fallback", MUG)
+    assert grounding["reason"] == (
+        "vlm: cannot reach http://127.0.0.1:9/v1/chat/completions: ConnectionError; fell back to the oracle obstacle"
+    )
+    assert grounding["n_points"] > 400
+
+
+def test_vlm_down_with_no_fallback_gives_an_empty_cloud_and_no_ellipsoid():
+    vlm = StubVLM(Identification("", "fallback", "timeout after 30 s"))
+    env = EllipsoidFitWrapper(ObstacleGroundingWrapper(FakeSceneEnv(), identify="vlm", vlm=vlm, preferred_names=[], fallback="none"))
+    _, info = env.reset()
+    grounding = info["grounding"]
+    check_grounding(grounding)
+    assert (grounding["status"], grounding["n_points"], grounding["obstacle_name"]) == ("empty", 0, "")
+    assert grounding["reason"] == "vlm: timeout after 30 s; no obstacle (fallback='none')"
+    assert grounding["stage_counts"] == dict.fromkeys(["raw", "workspace", "voxel", "nearest", "dbscan"], 0)
+    check_ellipsoids(info["ellipsoids"])
+    assert info["ellipsoids"]["count"] == 0
+    _, _, _, _, info = env.step(ACTION)
+    check_grounding(info["grounding"])
+    check_ellipsoids(info["ellipsoids"])
+
+
+def test_vlm_name_matching_no_obstacle_falls_back():
+    env = ObstacleGroundingWrapper(FakeSceneEnv(), identify="vlm", vlm=StubVLM(Identification("wooden plate", "ok")), preferred_names=[])
+    _, info = env.reset()
+    assert info["grounding"]["status"] == "fallback"
+    assert info["grounding"]["reason"] == "'wooden plate' matches no obstacle in the scene; fell back to the oracle obstacle"
+    assert info["grounding"]["obstacle_name"] == "wooden plate" and info["grounding"]["n_points"] > 400
+
+
+def test_custom_identifier_of_an_unseen_obstacle_is_empty():
+    env = ObstacleGroundingWrapper(FakeSceneEnv(), identify=lambda scene, info: "moka_pot_obstacle_1")
+    _, info = env.reset()
+    grounding = info["grounding"]
+    assert (grounding["status"], grounding["identify"], grounding["n_points"]) == ("empty", "<lambda>", 0)
+    assert grounding["reason"] == "no pixels of 'moka_pot_obstacle_1' in agentview, backview"
+
+
+def test_failing_grounder_is_recorded_not_raised():
+    def broken(scene, frame, name):
+        raise RuntimeError("detector exploded")
+
+    env = ObstacleGroundingWrapper(FakeSceneEnv(), ground=broken, cameras=("agentview",))
+    _, info = env.reset()
+    assert (info["grounding"]["status"], info["grounding"]["ground"]) == ("empty", "broken")
+    assert info["grounding"]["reason"].startswith("ground failed on agentview: RuntimeError: detector exploded")
+
+
+def test_dbscan_fallback_is_reported_as_fallback():
+    env = ObstacleGroundingWrapper(FakeSceneEnv(), min_points=5000)
+    _, info = env.reset()
+    assert info["grounding"]["status"] == "fallback"
+    assert info["grounding"]["reason"].startswith("dbscan skipped:")
+    assert info["grounding"]["stage_counts"]["dbscan"] == info["grounding"]["stage_counts"]["nearest"]
+
+
+def test_workspace_excludes_everything():
+    base = FakeSceneEnv()
+    base.scene.workspace_bounds = lambda: np.array([[1.0, 2.0], [1.0, 2.0], [1.0, 2.0]])
+    _, info = ObstacleGroundingWrapper(base).reset()
+    assert info["grounding"]["status"] == "empty"
+    assert info["grounding"]["reason"].startswith("all ") and info["grounding"]["reason"].endswith("outside the workspace bounds")
+
+
+def test_constructor_errors():
+    env = FakeSceneEnv()
+    with pytest.raises(TypeError, match="ObstacleGroundingWrapper needs env.unwrapped.scene implementing"):
+        ObstacleGroundingWrapper(gym.make("CartPole-v1"))
+    with pytest.raises(TypeError, match="EllipsoidFitWrapper needs env.unwrapped.scene implementing"):
+        EllipsoidFitWrapper(gym.make("CartPole-v1"))
+    with pytest.raises(ValueError, match=r"identify must be one of \['oracle', 'vlm'\] or a callable, got 'gpt'"):
+        ObstacleGroundingWrapper(env, identify="gpt")
+    with pytest.raises(ValueError, match=r"ground must be one of \['segmentation', 'groundingdino'\]"):
+        ObstacleGroundingWrapper(env, ground="sam")
+    with pytest.raises(ValueError, match="cameras must be a non-empty sequence of distinct camera names"):
+        ObstacleGroundingWrapper(env, cameras=("agentview", "agentview"))
+    with pytest.raises(ValueError, match="update_every must be an int >= 0, got -1"):
+        ObstacleGroundingWrapper(env, update_every=-1)
+    with pytest.raises(ValueError, match=r"fallback must be one of \['oracle', 'none'\], got 'random'"):
+        ObstacleGroundingWrapper(env, fallback="random")
+    with pytest.raises(ValueError, match="identify='vlm' needs vlm=VLMClient"):
+        ObstacleGroundingWrapper(env, identify="vlm")
+    with pytest.raises(ValueError, match=r"keep_fraction must lie in \(0, 1\], got 1.5"):
+        ObstacleGroundingWrapper(env, keep_fraction=1.5)
+    with pytest.raises(ValueError, match="voxel_size must be > 0 or None, got 0"):
+        ObstacleGroundingWrapper(env, voxel_size=0)
+    with pytest.raises(ValueError, match=r"ee_semi_axes must be 3 positive lengths, got \(0.1, -0.1, 0.1\)"):
+        EllipsoidFitWrapper(env, ee_semi_axes=(0.1, -0.1, 0.1))
+    with pytest.raises(ValueError, match="ee_offset must be 3 finite numbers"):
+        EllipsoidFitWrapper(env, ee_offset=(0.0, 0.0))
+    with pytest.raises(ValueError, match="min_points must be an int >= 1, got 0"):
+        EllipsoidFitWrapper(env, min_points=0)
+
+
+def test_constructor_arguments_are_recorded():
+    env = EllipsoidFitWrapper(ObstacleGroundingWrapper(FakeSceneEnv(), update_every=5), min_points=20)
+    assert env._saved_kwargs["min_points"] == 20
+    assert env.env._saved_kwargs["update_every"] == 5
