@@ -18,18 +18,23 @@ def finite_array(name: str, value: object, shape: tuple[int | None, ...]) -> np.
     if array.ndim != len(shape) or any(want is not None and got != want for got, want in zip(array.shape, shape)):
         raise ValueError(f"{name} must have shape {_shape_text(shape)}; got shape {array.shape}")
     if not np.isfinite(array).all():
-        raise ValueError(f"{name} must be finite; got {np.array2string(array, threshold=12)}")
+        raise ValueError(f"{name} must be finite; got {value_text(array)}")
     return array
 
 
-def positive_float(name: str, value: object) -> float:
-    """Return ``value`` as a finite float > 0, else raise ValueError naming ``name``."""
+def value_text(array: np.ndarray) -> str:
+    """A short rendering of an array for error messages: a list when small, a summary when large."""
+    return str(array.tolist()) if array.size <= 12 else np.array2string(array, threshold=12)
+
+
+def positive_float(name: str, value: object, *, allow_zero: bool = False) -> float:
+    """Return ``value`` as a finite float > 0 (or >= 0 with ``allow_zero``), else raise ValueError naming ``name``."""
     try:
         number = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError):
         number = float("nan")
-    if not np.isfinite(number) or number <= 0.0:
-        raise ValueError(f"{name} must be a finite number > 0; got {value!r}")
+    if not np.isfinite(number) or number < 0.0 or (number == 0.0 and not allow_zero):
+        raise ValueError(f"{name} must be a finite number {'>=' if allow_zero else '>'} 0; got {value!r}")
     return number
 
 

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from aegis_gym.geometry._checks import finite_array
+from aegis_gym.geometry._checks import finite_array, value_text
 from aegis_gym.geometry.rotations import quat_to_matrix
 
 __all__ = ["Ellipsoid", "contact_function"]
@@ -50,7 +50,7 @@ class Ellipsoid:
         rotation = finite_array("rotation", self.rotation, (3, 3))
         semi_axes = finite_array("semi_axes", self.semi_axes, (3,))
         if np.any(semi_axes <= 0.0):
-            raise ValueError(f"semi_axes must be > 0; got {semi_axes}")
+            raise ValueError(f"semi_axes must be > 0; got {value_text(semi_axes)}")
         deviation = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
         if deviation > ROTATION_TOLERANCE or np.linalg.det(rotation) < 0.0:
             raise ValueError(

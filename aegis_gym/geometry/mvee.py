@@ -15,7 +15,7 @@ from scipy.spatial import ConvexHull
 from aegis_gym.geometry._checks import finite_array, positive_float
 from aegis_gym.geometry.ellipsoid import Ellipsoid
 
-__all__ = ["fit_mvee"]
+__all__ = ["fit_mvee", "mvee_reference"]
 
 CONTAINMENT_MARGIN = 1e-9
 """Relative growth applied after the exact rescale, so rounding never leaves a point outside."""
@@ -216,3 +216,21 @@ def _solve_spd(matrix: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     if info != 0:
         return np.linalg.lstsq(matrix, rhs, rcond=None)[0]
     return solution
+
+
+def mvee_reference(points: np.ndarray) -> Ellipsoid:
+    """The MVEE by a generic conic solver: ``max log det M s.t. ‖M xᵢ − g‖ ≤ 1`` (cvxpy, Clarabel).
+
+    Slow (hundreds of milliseconds to seconds); the ground truth for tests and the benchmark.
+    Needs ``cvxpy`` (the ``test`` extra). Full-dimensional clouds only.
+    """
+    import cvxpy as cp
+
+    points = finite_array("points", points, (None, 3))
+    matrix, offset = cp.Variable((3, 3), PSD=True), cp.Variable(3)
+    constraints = [cp.norm(points @ matrix - offset[None, :], axis=1) <= 1.0]
+    cp.Problem(cp.Maximize(cp.log_det(matrix)), constraints).solve(solver=cp.CLARABEL)
+    inverse_radii, rotation = np.linalg.eigh(matrix.value)
+    if np.linalg.det(rotation) < 0.0:
+        rotation[:, -1] *= -1.0
+    return Ellipsoid(center=np.linalg.solve(matrix.value, offset.value), rotation=rotation, semi_axes=1.0 / inverse_radii)

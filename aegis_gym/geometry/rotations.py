@@ -5,9 +5,22 @@ Every function accepts a single element or a stack (leading batch dimensions) an
 
 from __future__ import annotations
 
+from typing import TypeVar
+
 import numpy as np
 
-__all__ = ["axis_angle_to_matrix", "matrix_to_quat", "quat_to_axis_angle", "quat_to_matrix", "skew"]
+from aegis_gym.geometry._checks import value_text
+
+__all__ = [
+    "axis_angle_to_matrix",
+    "matrix_to_quat",
+    "quat_to_axis_angle",
+    "quat_to_matrix",
+    "quat_to_matrix_entries",
+    "skew",
+]
+
+Scalar = TypeVar("Scalar", float, np.ndarray)
 
 
 def _last_axis(name: str, value: object, size: int) -> np.ndarray:
@@ -15,7 +28,7 @@ def _last_axis(name: str, value: object, size: int) -> np.ndarray:
     if array.ndim == 0 or array.shape[-1] != size:
         raise ValueError(f"{name} must have shape (..., {size}); got shape {array.shape}")
     if not np.isfinite(array).all():
-        raise ValueError(f"{name} must be finite; got {np.array2string(array, threshold=12)}")
+        raise ValueError(f"{name} must be finite; got {value_text(array)}")
     return array
 
 
@@ -59,14 +72,21 @@ def quat_to_matrix(quat: np.ndarray) -> np.ndarray:
     quat = _last_axis("quat", quat, 4)
     norm_sq = np.einsum("...i,...i->...", quat, quat)
     if np.any(norm_sq < 1e-12):
-        raise ValueError(f"quat must be non-zero; got {np.array2string(quat, threshold=12)}")
-    x, y, z, w = np.moveaxis(quat, -1, 0)
+        raise ValueError(f"quat must be non-zero; got {value_text(quat)}")
+    rows = quat_to_matrix_entries(*np.moveaxis(quat, -1, 0), norm_sq)
+    return np.stack(rows, axis=-1).reshape(quat.shape[:-1] + (3, 3))
+
+
+def quat_to_matrix_entries(x: Scalar, y: Scalar, z: Scalar, w: Scalar, norm_sq: Scalar) -> tuple[Scalar, ...]:
+    """The nine entries (row-major) of the rotation matrix of ``(x, y, z, w)`` with squared norm ``norm_sq``.
+
+    Works on Python floats (the CBF hot path) and on numpy arrays alike (:func:`quat_to_matrix`).
+    """
     s = 2.0 / norm_sq
     xx, yy, zz = s * x * x, s * y * y, s * z * z
     xy, xz, yz = s * x * y, s * x * z, s * y * z
     wx, wy, wz = s * w * x, s * w * y, s * w * z
-    rows = [1.0 - yy - zz, xy - wz, xz + wy, xy + wz, 1.0 - xx - zz, yz - wx, xz - wy, yz + wx, 1.0 - xx - yy]
-    return np.stack(rows, axis=-1).reshape(quat.shape[:-1] + (3, 3))
+    return (1.0 - yy - zz, xy - wz, xz + wy, xy + wz, 1.0 - xx - zz, yz - wx, xz - wy, yz + wx, 1.0 - xx - yy)
 
 
 def matrix_to_quat(rotation: np.ndarray) -> np.ndarray:
@@ -86,7 +106,7 @@ def matrix_to_quat(rotation: np.ndarray) -> np.ndarray:
     if rotation.ndim < 2 or rotation.shape[-2:] != (3, 3):
         raise ValueError(f"rotation must have shape (..., 3, 3); got shape {rotation.shape}")
     if not np.isfinite(rotation).all():
-        raise ValueError(f"rotation must be finite; got {np.array2string(rotation, threshold=12)}")
+        raise ValueError(f"rotation must be finite; got {value_text(rotation)}")
     m = rotation.reshape(-1, 3, 3)
     trace = np.trace(m, axis1=1, axis2=2)
     # Four algebraically equal forms of 4·q·q_k; each row uses the one with the largest pivot.
