@@ -21,6 +21,7 @@ from aegis_gym.perception import (
     frame_points,
     fuse_clouds,
     intrinsics_from_fovy,
+    masked_cloud,
     mujoco_camera_to_world,
     opengl_to_upright,
     robosuite_camera_frame,
@@ -239,3 +240,14 @@ def test_real_mujoco_render_back_projects_onto_the_sphere():
     assert report["n"] > 300
     assert report["median_error"] < 1.5e-3
     assert report["max_error"] < 4e-3
+
+
+def test_masked_cloud_fuses_one_mask_per_frame():
+    frame = CameraFrame("cam", np.full((2, 2), 2.0), np.eye(3), np.eye(4))
+    masks = [np.eye(2, dtype=bool), np.ones((2, 2), bool)]
+    cloud = masked_cloud([frame, frame], masks)
+    np.testing.assert_array_equal(cloud, np.vstack([frame_points(frame, masks[0]), frame_points(frame, masks[1])]))
+    with pytest.raises(ValueError, match="need one mask per frame, got 2 frames and 1 masks"):
+        masked_cloud([frame, frame], masks[:1])
+    with pytest.raises(ValueError, match=r"every cloud must have shape \(n, 3\), got \(4,\)"):
+        fuse_clouds([np.zeros(4)])

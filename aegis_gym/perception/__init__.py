@@ -45,7 +45,7 @@ from aegis_gym.perception.identify import (
     parse_answer,
     preferred_names_for_suite,
 )
-from aegis_gym.perception.pointcloud import back_project, frame_points, fuse_clouds
+from aegis_gym.perception.pointcloud import back_project, frame_points, fuse_clouds, masked_cloud
 
 __all__ = [
     "OBSTACLE_KEYWORDS",
@@ -69,6 +69,7 @@ __all__ = [
     "fuse_clouds",
     "intrinsics_from_fovy",
     "keep_nearest_fraction",
+    "masked_cloud",
     "match_obstacle",
     "mujoco_camera_to_world",
     "neighbour_spacing",

@@ -6,7 +6,7 @@ integer indices (OpenCV's convention; :mod:`aegis_gym.perception.camera` builds 
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
@@ -77,5 +77,21 @@ def fuse_clouds(clouds: Iterable[np.ndarray]) -> np.ndarray:
         >>> fuse_clouds([np.zeros((2, 3)), np.ones((1, 3))]).shape
         (3, 3)
     """
-    arrays = [np.asarray(cloud, dtype=np.float64).reshape(-1, 3) for cloud in clouds]
+    arrays = [np.asarray(cloud, dtype=np.float64) for cloud in clouds]
+    for array in arrays:
+        if array.ndim != 2 or array.shape[1] != 3:
+            raise ValueError(f"every cloud must have shape (n, 3), got {array.shape}")
     return np.concatenate(arrays, axis=0) if arrays else np.zeros((0, 3))
+
+
+def masked_cloud(frames: Sequence[CameraFrame], masks: Sequence[np.ndarray]) -> np.ndarray:
+    """Fused world cloud of each frame's masked pixels (one mask per frame).
+
+    Example:
+        >>> frame = CameraFrame("cam", np.full((1, 2), 1.0), np.eye(3), np.eye(4))
+        >>> masked_cloud([frame, frame], [np.array([[True, False]]), np.array([[True, True]])]).shape
+        (3, 3)
+    """
+    if len(frames) != len(masks):
+        raise ValueError(f"need one mask per frame, got {len(frames)} frames and {len(masks)} masks")
+    return fuse_clouds(frame_points(frame, mask) for frame, mask in zip(frames, masks))

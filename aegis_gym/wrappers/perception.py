@@ -30,7 +30,7 @@ from aegis_gym.perception.identify import (
     oracle_obstacle,
     preferred_names_for_suite,
 )
-from aegis_gym.perception.pointcloud import frame_points, fuse_clouds
+from aegis_gym.perception.pointcloud import masked_cloud
 from aegis_gym.wrappers._checks import require_info, require_scene
 
 IDENTIFY_METHODS = ("oracle", "vlm")
@@ -285,16 +285,15 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._identify_notes = tuple(notes)
         notes = list(self._identify_notes)
         target = self._target(self._name, info, notes)
-        clouds = []
+        masks: dict[str, np.ndarray] = {}
         if target:
             for camera, frame in frames.items():
                 try:
-                    mask = self._ground(self.scene, frame, target)
+                    masks[camera] = self._ground(self.scene, frame, target)
                 except Exception as error:  # detector or user grounder failing is data, not a crash
                     notes.append(f"ground failed on {camera}: {type(error).__name__}: {error}")
-                    continue
-                clouds.append(frame_points(frame, mask))
-        cleaned = clean_cloud(fuse_clouds(clouds), self.scene.workspace_bounds(), **self.clean_options)
+        cloud = masked_cloud([frames[camera] for camera in masks], list(masks.values()))
+        cleaned = clean_cloud(cloud, self.scene.workspace_bounds(), **self.clean_options)
         notes += cleaned.notes
         counts = cleaned.stage_counts
         if target and counts["raw"] == 0:
