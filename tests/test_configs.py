@@ -87,7 +87,7 @@ def test_full_protocol_preset_selects_1600_episodes():
 
 def test_ablation_presets_are_multiruns_over_one_parameter():
     expected = {
-        "ablation_alpha": "filter.cbf.alpha", "ablation_k": "filter.cbf.k", "ablation_ee_size": "filter.fit.ee_scale",
+        "ablation_alpha": "filter.cbf.alpha", "ablation_k": "filter.cbf.k", "ablation_ee_size": "filter.fit.ee_semi_axes",
         "ablation_perception": "perception", "ablation_action_space": "filter",
     }
     for preset, swept in expected.items():

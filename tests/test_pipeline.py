@@ -169,7 +169,8 @@ def _closed_port() -> int:
 def test_dead_policy_server_fails_fast(tmp_path):
     port = _closed_port()
     start = time.perf_counter()
-    with pytest.raises(PolicyServerUnreachable, match=f"cannot reach the openpi policy server at ws://127.0.0.1:{port}"):
+    message = f"cannot reach the openpi policy server at ws://127.0.0.1:{port}"
+    with pytest.raises(PolicyServerUnreachable, match=message):
         run(toy_config(tmp_path, "policy=pi05", "policy.host=127.0.0.1", f"policy.port={port}",
                        "policy.connect_deadline_s=0.5"))
     assert time.perf_counter() - start < 15.0
@@ -195,3 +196,74 @@ def test_wandb_logger_offline(tmp_path, monkeypatch):
     runs = list((tmp_path / "wandb").glob("offline-run-*"))
     assert len(runs) == 1
     assert list(runs[0].glob("*.wandb"))
+
+
+PRESETS = sorted(p.stem for p in (ROOT / "conf" / "experiment").glob("*.yaml"))
+TINY_SELECTION = ["env.tasks=[0]", "env.levels=[II]", "env.episodes=[0]", "env.horizon=5"]
+
+
+def sweep_points(preset: str) -> list[list[str]]:
+    """The overrides of every job a preset's multirun launches ([[]] for a single-run preset)."""
+    with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
+        params = compose("config", [f"experiment={preset}"], return_hydra_config=True).hydra.sweeper.params or {}
+    points: list[list[str]] = [[]]
+    for key, values in params.items():
+        points = [point + [f"{key}={value}"] for point in points for value in _split_sweep(str(values))]
+    return points
+
+
+def _split_sweep(values: str) -> list[str]:
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    override = OverridesParser.create().parse_overrides([f"x={values}"])[0]
+    return list(override.sweep_string_iterator()) if override.is_sweep_override() else [values]
+
+
+def _service_error(point: list[str]) -> tuple[type[Exception], str] | None:
+    """The fail-fast error a sweep point must give on a machine without a VLM server or torch."""
+    if any("perception=vlm" in o for o in point):
+        from aegis_gym.perception.identify import VLMUnavailableError
+
+        return VLMUnavailableError, "VLM endpoint unusable"
+    if any(o.endswith("_gdino") for o in point):
+        if importlib.util.find_spec("torch") is None or importlib.util.find_spec("transformers") is None:
+            return ImportError, "GroundingDINO grounding needs torch and transformers"
+        from huggingface_hub import try_to_load_from_cache
+
+        from aegis_gym.perception.grounding import DEFAULT_DETECTOR
+
+        if not isinstance(try_to_load_from_cache(DEFAULT_DETECTOR, "config.json"), str):
+            return OSError, "couldn't find them in the cached files"
+    return None
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_every_preset_runs_each_of_its_jobs_on_the_toy_env(tmp_path, monkeypatch, preset):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    dead_vlm = f"perception.grounding.vlm.base_url=http://127.0.0.1:{_closed_port()}/v1"
+    for index, point in enumerate(sweep_points(preset)):
+        overrides = [f"experiment={preset}", "policy=random", *TINY_SELECTION, *point]
+        if any("perception=vlm" in o for o in point):
+            overrides.append(dead_vlm)
+        cfg = toy_config(tmp_path / str(index), *overrides)
+        expected_error = _service_error(point)
+        if expected_error is not None:
+            with pytest.raises(expected_error[0], match=expected_error[1]):
+                run(cfg)
+            continue
+        summary = run(cfg)
+        assert summary["totals"] == summary["totals"] | {"episodes": 1, "errors": 0}, point
+        record = read_jsonl(tmp_path / str(index) / "episodes.jsonl")[0]
+        assert record["steps"] == 5 and record["status"] == "ok"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset", PRESETS)
+def test_every_preset_runs_one_short_safelibero_episode(tmp_path, preset):
+    point = next((p for p in sweep_points(preset) if _service_error(p) is None), None)
+    if point is None:
+        pytest.skip(f"every job of {preset} needs a VLM server or torch")
+    base = ["env=safelibero", "progress=false", "output.plots=false", f"run_dir={tmp_path}"]
+    summary = run(compose_config([*base, f"experiment={preset}", *TINY_SELECTION, "env.suites=[spatial]", *point]))
+    assert summary["totals"] == summary["totals"] | {"episodes": 1, "errors": 0}
+    assert read_jsonl(tmp_path / "episodes.jsonl")[0]["steps"] == 5

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def record(episode, *, suite="spatial", level="II", filter="none", success=False, collided=False, steps=300,
            status="ok", policy="pi05"):
     return {
-        "suite": suite, "task": 0, "level": level, "episode": episode, "policy": policy, "filter": filter,
+        "suite": suite, "task": 0, "level": level, "episode": episode, "seed": 7, "policy": policy, "filter": filter,
         "perception": "none" if filter == "none" else "oracle_seg", "variant": "", "status": status,
         "success": success, "steps": steps, "horizon": 300, "collided_displacement": collided,
         "collided_contact": collided, "wall_s": 1.0, "policy_ms": 10.0, "filter_us": None if filter == "none" else 5.0,
@@ -72,7 +72,8 @@ def test_markdown_rows_compare_methods_side_by_side(two_runs):
     assert lines[0] == ("| policy | filter | perception | variant | level | n | errors | spatial CAR | spatial TSR | "
                         "spatial ETS | object CAR | object TSR | object ETS | avg CAR | avg TSR | avg ETS |")
     assert "| pi05 | none | none |  | II | 4 | 0 | 25.0 | 25.0 | 255.0 | – | – | – | 25.0 | 25.0 | 255.0 |" in lines
-    assert "| pi05 | aegis | oracle_seg |  | II | 4 | 1 | 100.0 | 75.0 | 187.5 | – | – | – | 100.0 | 75.0 | 187.5 |" in lines
+    assert ("| pi05 | aegis | oracle_seg |  | II | 4 | 1 | 100.0 | 75.0 | 187.5 | – | – | – | 100.0 | 75.0 | 187.5 |"
+            in lines)
 
 
 def test_report_command_writes_tables_and_figures(two_runs, tmp_path, capsys):

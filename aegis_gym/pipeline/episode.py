@@ -129,7 +129,7 @@ def run_episode(
         video.close()
     trace = None
     if keep_trace:
-        trace = {k: record[k] for k in ("suite", "task", "level", "episode", *method)} | stats.trace
+        trace = {k: record[k] for k in ("suite", "task", "level", "episode", "seed", *method)} | stats.trace
     return record, trace
 
 

@@ -27,6 +27,15 @@ def _pyplot():
     return plt
 
 
+def _save(plt: Any, fig: Any, legend_axis: Any, path: str | os.PathLike) -> Path:
+    legend_axis.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def method_label(method: dict[str, Any]) -> str:
     """``policy+filter`` plus the perception (when a filter is on) and the variant.
 
@@ -64,12 +73,7 @@ def plot_h_traces(traces: Sequence[dict[str, Any]], path: str | os.PathLike) -> 
     axes[-1].axhline(1e3 * DISPLACEMENT_THRESHOLD_M, color="r", lw=1.0, ls="--")
     axes[-1].set_ylabel("obstacle displacement (mm)")
     axes[-1].set_xlabel("policy step")
-    axes[0].legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, axes[0], path)
 
 
 def plot_rates(summary: dict[str, Any], path: str | os.PathLike, level: str = ALL_LEVELS) -> Path | None:
@@ -90,10 +94,5 @@ def plot_rates(summary: dict[str, Any], path: str | os.PathLike, level: str = AL
         axis.set_ylim(0, 100)
         axis.set_ylabel(f"{metric} (%)")
         axis.set_title(f"{metric}, level {level}")
-    axes[0].legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, axes[0], path)
 

@@ -2,7 +2,7 @@
 
 ``aegis-gym report RUN_DIR... [--out DIR]`` (or ``python -m aegis_gym.pipeline.report``) walks
 every given directory for ``episodes.jsonl`` files (a whole multirun included), merges them (the
-last record of a repeated episode wins) and writes one table comparing every
+last record of a repeated episode wins; different seeds are repeats, all kept) and writes one table comparing every
 policy/filter/perception/variant side by side: ``table.md``, ``table.csv``, ``summary.json``,
 ``rates.png`` and ``h_traces.png``.
 """
@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from aegis_gym.pipeline.plots import plot_h_traces, plot_rates
-from aegis_gym.pipeline.results import TRACES_FILE, find_episode_files, latest_by_key, read_jsonl
+from aegis_gym.pipeline.results import MERGE_FIELDS, TRACES_FILE, find_episode_files, latest_by_key, read_jsonl
 from aegis_gym.pipeline.summary import build_summary, csv_table, markdown_table
 
 MAX_PLOTTED_TRACES = 12
@@ -52,13 +52,17 @@ def write_report(
 
 
 def load_runs(run_dirs: Sequence[str | os.PathLike]) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-    """Records and traces of every ``episodes.jsonl`` in or below ``run_dirs``, merged by episode key."""
+    """Records and traces of every ``episodes.jsonl`` in or below ``run_dirs``, merged by episode key.
+
+    Repeats of an episode with different seeds (a multirun over ``seed``) are all kept; the same
+    episode with the same seed in two directories counts once, the last one read winning.
+    """
     records: list[dict[str, Any]] = []
     traces: list[dict[str, Any]] = []
     for path in find_episode_files(run_dirs):
         records += read_jsonl(path)
         traces += read_jsonl(path.parent / TRACES_FILE)
-    return latest_by_key(records), latest_by_key(traces)
+    return latest_by_key(records, MERGE_FIELDS), latest_by_key(traces, MERGE_FIELDS)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

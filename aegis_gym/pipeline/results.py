@@ -19,27 +19,29 @@ import json
 import math
 import os
 import warnings
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 EPISODES_FILE = "episodes.jsonl"
 TRACES_FILE = "traces.jsonl"
 KEY_FIELDS = ("suite", "task", "level", "episode", "policy", "filter", "perception", "variant")
+MERGE_FIELDS = (*KEY_FIELDS, "seed")
+"""Across run directories the seed tells repeats apart (within one directory it is fixed)."""
 
 
-def record_key(record: dict[str, Any]) -> tuple:
-    """The resume/merge key of a record: scenario, episode and method.
+def record_key(record: dict[str, Any], fields: Sequence[str] = KEY_FIELDS) -> tuple:
+    """The resume key of a record: scenario, episode and method (or the values of ``fields``).
 
     Example:
         >>> record_key({"suite": "spatial", "task": 0, "level": "II", "episode": 3, "policy": "scripted",
         ...             "filter": "none", "perception": "none", "variant": ""})
         ('spatial', 0, 'II', 3, 'scripted', 'none', 'none', '')
     """
-    missing = [f for f in KEY_FIELDS if f not in record]
+    missing = [f for f in fields if f not in record]
     if missing:
         raise ValueError(f"record lacks key fields {missing}: {record!r}")
-    return tuple(record[f] for f in KEY_FIELDS)
+    return tuple(record[f] for f in fields)
 
 
 def to_jsonable(value: Any) -> Any:
@@ -123,8 +125,8 @@ def read_jsonl(path: str | os.PathLike) -> list[dict[str, Any]]:
     return list(_iter_lines(path)) if path.exists() else []
 
 
-def latest_by_key(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One record per :func:`record_key`, the last one written winning (a retried episode).
+def latest_by_key(records: Iterable[dict[str, Any]], fields: Sequence[str] = KEY_FIELDS) -> list[dict[str, Any]]:
+    """One record per :func:`record_key` over ``fields``, the last one written winning (a retried episode).
 
     Example:
         >>> base = {"suite": "s", "task": 0, "level": "I", "policy": "p", "filter": "f", "perception": "x",
@@ -135,7 +137,7 @@ def latest_by_key(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     """
     latest: dict[tuple, dict[str, Any]] = {}
     for record in records:
-        key = record_key(record)
+        key = record_key(record, fields)
         latest.pop(key, None)
         latest[key] = record
     return list(latest.values())

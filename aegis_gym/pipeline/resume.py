@@ -66,9 +66,10 @@ def check_resume_config(run_dir: str | os.PathLike, current: dict[str, Any]) -> 
         path.write_text(json.dumps(current, indent=2, sort_keys=True) + "\n", encoding="utf-8")
         return
     stored = json.loads(path.read_text(encoding="utf-8"))
-    differing = sorted(k for k in stored.keys() | current.keys() if stored.get(k, "<unset>") != current.get(k, "<unset>"))
+    unset = "<unset>"
+    differing = sorted(k for k in stored.keys() | current.keys() if stored.get(k, unset) != current.get(k, unset))
     if differing:
-        changes = "; ".join(f"{k}: {stored.get(k, '<unset>')!r} -> {current.get(k, '<unset>')!r}" for k in differing)
+        changes = "; ".join(f"{k}: {stored.get(k, unset)!r} -> {current.get(k, unset)!r}" for k in differing)
         raise ValueError(
             f"run directory {str(run_dir)!r} holds episodes of a different config ({changes}); "
             "resuming would mix them. Use another experiment_name (or hydra.run.dir / run_dir), "

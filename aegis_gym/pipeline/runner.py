@@ -243,7 +243,8 @@ def _run_in_workers(
                     if lost is not None:
                         remaining -= 1
                         died = RuntimeError(f"worker process died (exit code {process.exitcode}) during the episode")
-                        yield mark_failed(new_record(lost, method, episode_seed(int(settings["seed"]), lost)), died), None
+                        record = new_record(lost, method, episode_seed(int(settings["seed"]), lost))
+                        yield mark_failed(record, died), None
                     if process.exitcode != 0 and remaining:
                         restarts += 1
                         if restarts > WORKER_RESTARTS_PER_WORKER * workers:

@@ -6,7 +6,8 @@
 - **TSR** (task success rate, %): share of episodes that reached the goal within the horizon.
 - **ETS** (executed task steps): mean policy steps, a timeout counting the full horizon.
 
-Rows are sorted by policy, then the bare policy before its filters. Only episodes with ``status == "ok"`` enter the metrics; errors are counted separately. The
+Rows are sorted by policy, the bare policy before its filters. Only episodes with
+``status == "ok"`` enter the metrics; errors are counted separately. The
 ``avg`` column and the ``I+II`` row pool the episodes they cover (equal to the mean of the suites
 when every suite has the same number of episodes, as in the full protocol).
 """
