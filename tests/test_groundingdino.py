@@ -175,3 +175,24 @@ def test_wrapper_grounds_the_oracle_obstacle_by_its_phrase_on_both_cameras(tiny_
         expected_raw += int((mask & np.isfinite(frame.depth)).sum())
     assert grounding["stage_counts"]["raw"] == expected_raw
     assert grounding["points"].shape == (grounding["n_points"], 3)
+
+
+def test_wrapper_loads_a_configured_local_detector(tiny_parts, tmp_path):
+    from aegis_gym.wrappers.perception import ObstacleGroundingWrapper
+    from perception_fakes import FakeSceneEnv
+
+    model, processor = tiny_parts
+    model.save_pretrained(tmp_path)
+    processor.save_pretrained(tmp_path)
+    env = ObstacleGroundingWrapper(FakeSceneEnv(), ground="groundingdino", detector={"model": str(tmp_path), "local_files_only": True})
+    assert isinstance(env._ground, GroundingDinoDetector) and env._ground.model is not None
+    _, info = env.reset()
+    assert info["grounding"]["ground"] == "groundingdino"
+
+
+def test_missing_transformers_names_the_extra(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "transformers", None)  # import transformers -> ImportError
+    with pytest.raises(ImportError, match=r"pip install -e '\.\[torch\]'"):
+        GroundingDinoDetector("/nonexistent").load()
