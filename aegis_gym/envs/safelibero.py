@@ -516,3 +516,53 @@ class SafeLiberoScene:
 
     def workspace_bounds(self) -> np.ndarray:
         return self._env.scenario.workspace.copy()
+
+    # ------------------------------------------------------------------ privileged (scripted expert)
+    def goal_predicates(self) -> list[tuple[str, ...]]:
+        """The BDDL goal as tuples, e.g. ``[("on", "akita_black_bowl_1", "plate_1")]``."""
+        return [tuple(predicate) for predicate in self.sim_env.parsed_problem["goal_state"]]
+
+    def object_bounds(self, name: str) -> np.ndarray:
+        """(2, 3) world axis-aligned [min, max] of an object's or fixture's collision geoms."""
+        model = self.sim.model
+        raw_model = model._model
+        if name in self._root_body:
+            root = self._root_body[name]
+        else:
+            fixture = self.sim_env.fixtures_dict.get(name)
+            if fixture is None:
+                raise ValueError(f"unknown object {name!r}; objects: {sorted(self._root_body)}")
+            root = model.body_name2id(fixture.root_body)
+        body_ids = [root] + [b for b in range(raw_model.nbody) if self._is_descendant(b, root)]
+        geoms = np.flatnonzero(np.isin(np.asarray(raw_model.geom_bodyid), body_ids))
+        collides = (np.asarray(raw_model.geom_contype)[geoms] | np.asarray(raw_model.geom_conaffinity)[geoms]) != 0
+        geoms = geoms[collides] if collides.any() else geoms
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+        points = []
+        for geom in geoms:
+            aabb = np.asarray(raw_model.geom_aabb[geom])
+            rotation = np.asarray(self.sim.data.geom_xmat[geom]).reshape(3, 3)
+            points.append((aabb[:3] + signs * aabb[3:]) @ rotation.T + np.asarray(self.sim.data.geom_xpos[geom]))
+        points = np.concatenate(points)
+        return np.stack([points.min(axis=0), points.max(axis=0)])
+
+    def _is_descendant(self, body: int, root: int) -> bool:
+        parents = self.sim.model._model.body_parentid
+        while body > 0:
+            body = int(parents[body])
+            if body == root:
+                return True
+        return False
+
+    def region_position(self, name: str) -> np.ndarray:
+        """World position of a BDDL region site (e.g. ``basket_1_contain_region``) or object."""
+        if name in self._root_body:
+            return self.body_position(name)
+        model = self.sim.model
+        try:
+            return np.array(self.sim.data.site_xpos[model.site_name2id(name)], dtype=np.float64)
+        except ValueError:
+            fixture = self.sim_env.fixtures_dict.get(name)
+            if fixture is None:
+                raise ValueError(f"unknown region or object {name!r}") from None
+            return np.array(self.sim.data.xpos[model.body_name2id(fixture.root_body)], dtype=np.float64)
