@@ -8,7 +8,7 @@
 
 Rows are sorted by policy, the bare policy before its filters. Only episodes with
 ``status == "ok"`` enter the metrics; errors are counted separately. The
-``avg`` column and the ``I+II`` row pool the episodes they cover (equal to the mean of the suites
+``avg`` column and the ``I+II`` row (shown when a method has both levels) pool the episodes they cover (equal to the mean of the suites
 when every suite has the same number of episodes, as in the full protocol).
 """
 
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import csv
 import io
+import re
 from collections.abc import Iterable, Sequence
 from typing import Any
 
@@ -63,9 +64,14 @@ def method_of(record: dict[str, Any]) -> tuple[str, ...]:
     return tuple(str(record.get(f, "")) for f in METHOD_FIELDS)
 
 
+def _natural(text: str) -> tuple:
+    """Sort key reading digit runs as numbers: ``alpha=5.0`` before ``alpha=10.0``."""
+    return tuple(float(part) if i % 2 else part for i, part in enumerate(re.split(r"(\d+(?:\.\d+)?)", text)))
+
+
 def _method_order(method: tuple[str, ...]) -> tuple:
     policy, safety, perception, variant = method
-    return policy, safety != "none", safety, perception, variant
+    return policy, safety != "none", safety, perception, _natural(variant)
 
 
 def _mean(values: list[float]) -> float | None:
@@ -111,7 +117,10 @@ def table_rows(summary: dict[str, Any]) -> tuple[list[str], list[list[Any]]]:
     header = [*METHOD_FIELDS, "level", "n", "errors"] + [f"{c} {m}" for c in columns for m in METRICS]
     rows = []
     for method in summary["methods"]:
+        single_level = len(method["cells"]) == 2  # one level and its copy under I+II: one row
         for level, cells in method["cells"].items():
+            if single_level and level == ALL_LEVELS:
+                continue
             row = [method[f] for f in METHOD_FIELDS] + [level, cells[AVERAGE]["n"], cells[AVERAGE]["n_error"]]
             row += [cells[c][m] for c in columns for m in METRICS]
             rows.append(row)
