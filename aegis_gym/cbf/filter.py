@@ -161,8 +161,8 @@ class EllipsoidCBF:
 
         Raises:
             ValueError: wrong shapes, non-finite numbers, a non-unit quaternion or an obstacle
-                that is not an :class:`Ellipsoid`. A failed or infeasible QP is never raised:
-                it is reported with ``feasible=False``.
+                that is not an :class:`Ellipsoid`. A failed or infeasible QP, or a numerical
+                overflow inside the step, is never raised: it is reported with ``feasible=False``.
         """
         start = time.perf_counter()
         action = np.asarray(action, dtype=np.float64)
@@ -170,23 +170,25 @@ class EllipsoidCBF:
         ee_quat = np.asarray(ee_quat, dtype=np.float64)
         if action.shape != (7,) or ee_pos.shape != (3,) or ee_quat.shape != (4,):
             _raise_shape(action, ee_pos, ee_quat)
+        nominal, position, quat = action.tolist(), ee_pos.tolist(), ee_quat.tolist()
+        if not math.isfinite(sum(nominal) + sum(position) + sum(quat)):  # cheap screen, exact check if it trips
+            _require_finite(action, ee_pos, ee_quat)
         count = len(obstacles)
         if count != len(self._z):
             self._z = [None] * count
             self._constants = []
         if count == 0:
-            _require_finite(action, ee_pos, ee_quat)
             return action.copy(), FilterReport(np.zeros(0), math.inf, False, True, _elapsed_us(start), 0.0)
 
-        qx, qy, qz, qw = ee_quat.tolist()
+        qx, qy, qz, qw = quat
         norm_sq = qx * qx + qy * qy + qz * qz + qw * qw
         if not abs(norm_sq - 1.0) <= QUAT_NORM_TOLERANCE:
-            raise ValueError(f"ee_quat must be a finite unit quaternion (x, y, z, w); got {ee_quat.tolist()}")
+            raise ValueError(f"ee_quat must be a unit quaternion (x, y, z, w); got {quat} (squared norm {norm_sq:.6g})")
         rotation = quat_to_matrix_entries(qx, qy, qz, qw, norm_sq)
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = rotation
         o0, o1, o2 = self._offset
         lever = (r00 * o0 + r01 * o1 + r02 * o2, r10 * o0 + r11 * o1 + r12 * o2, r20 * o0 + r21 * o1 + r22 * o2)
-        px, py, pz = ee_pos.tolist()
+        px, py, pz = position
         center = (px + lever[0], py + lever[1], pz + lever[2])
 
         rows = []
@@ -195,21 +197,21 @@ class EllipsoidCBF:
             z = self._z[index]
             if z is None:
                 z = _unit((obstacle_center[0] - center[0], obstacle_center[1] - center[1], obstacle_center[2] - center[2]))
-            terms = barrier_terms(rotation, self._inv_semi_axes, center, obstacle_center, obstacle_shape, z, lever)
+            try:
+                terms = barrier_terms(rotation, self._inv_semi_axes, center, obstacle_center, obstacle_shape, z, lever)
+            except ZeroDivisionError:  # degenerate floats (an obstacle far below float resolution): no usable row
+                terms = (math.nan,) * 10
             mu_z = terms[7] * z[0] + terms[8] * z[1] + terms[9] * z[2]
             tangent = (terms[7] - mu_z * z[0], terms[8] - mu_z * z[1], terms[9] - mu_z * z[2])
             rows.append((terms, z, tangent))
 
-        nominal = action.tolist()
         if count == 1:
             safe, z_rates, intervened, feasible = self._project(nominal, rows[0])
         else:
             safe, z_rates, intervened, feasible = self._solve_qp(nominal, rows)
         h_values = [row[0][0] for row in rows]
-        if not math.isfinite(sum(safe) + sum(h_values)):
-            _require_finite(action, ee_pos, ee_quat)
-            if not all(map(math.isfinite, h_values + safe)):
-                safe, z_rates, intervened, feasible = self._fallback(nominal, rows)
+        if not math.isfinite(sum(safe) + sum(h_values)) and not all(map(math.isfinite, h_values + safe)):
+            safe, z_rates, intervened, feasible = self._fallback(nominal, rows)
         dt = self.dt
         for index, ((_, z, tangent), rate) in enumerate(zip(rows, z_rates)):
             step = dt * rate
@@ -295,7 +297,7 @@ class EllipsoidCBF:
 
 def _solve_rows(weights: np.ndarray, linear: np.ndarray, g: np.ndarray, h: np.ndarray) -> np.ndarray | None:
     """min ½xᵀPx + qᵀx s.t. Gx ≤ h with DAQP, then OSQP; None unless an answer satisfies the rows."""
-    for solver, options in (("daqp", {}), ("osqp", {"eps_abs": 1e-9, "eps_rel": 1e-9, "polish": True})):
+    for solver, options in (("daqp", {}), ("osqp", {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True})):
         try:
             x = qpsolvers.solve_qp(weights, linear, g, h, solver=solver, **options)
         except Exception:  # noqa: BLE001 - a solver crash is one more reason to try the next one

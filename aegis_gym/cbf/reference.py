@@ -72,7 +72,7 @@ def design_qp(
         u = cp.Variable(size)
         problem = cp.Problem(cp.Minimize(cp.sum(cp.multiply(weights, cp.square(u - reference)))),
                              [rows @ u + bounds >= 0.0])
-        problem.solve(solver=cp.OSQP, eps_abs=1e-10, eps_rel=1e-10, polish=True, max_iter=100000)
+        problem.solve(solver=cp.OSQP, eps_abs=1e-10, eps_rel=1e-10, polishing=True, max_iter=100000)
         solution = np.asarray(u.value)
     elif backend == "qpsolvers":
         import qpsolvers
