@@ -12,8 +12,10 @@ time of the full 1 600-episode protocol at the best rate.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -32,7 +34,8 @@ def time_run(overrides: list[str], run_dir: Path) -> tuple[float, dict]:
     with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("config", [*overrides, f"run_dir={run_dir}", "progress=false", "output.plots=false"])
     start = time.perf_counter()
-    summary = run(cfg)
+    with contextlib.redirect_stdout(sys.stderr):  # stdout carries only the JSON object
+        summary = run(cfg)
     return time.perf_counter() - start, summary
 
 

@@ -1,10 +1,11 @@
-"""The report merges run directories into one table with known CAR/TSR/ETS numbers."""
+"""The report merges run directories into one table with known CAR/TSR/ETS numbers; the aegis-gym CLI."""
 
 from __future__ import annotations
 
 import json
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -113,3 +114,30 @@ def test_command_line_entry_points(two_runs, tmp_path, module):
     assert out.returncode == 0, out.stderr
     assert "| pi05 | aegis | oracle_seg |" in out.stdout
     assert sorted(p.name for p in (tmp_path / "r").iterdir()) == ["summary.json", "table.csv", "table.md"]
+
+
+def test_cli_lists_commands_and_rejects_unknown_ones():
+    out = subprocess.run([sys.executable, "-m", "aegis_gym.cli", "--help"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0 and "report" in out.stdout and "download" in out.stdout
+    out = subprocess.run([sys.executable, "-m", "aegis_gym.cli", "train"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 2
+    assert "aegis-gym: unknown command 'train'; valid commands: report, download" in out.stderr
+
+
+def test_cli_download_unpacks_a_release_archive(tmp_path):
+    archive = tmp_path / "release.zip"
+    with zipfile.ZipFile(archive, "w") as zf:
+        for member in ("bddl_files/safelibero_spatial/0.bddl", "init_files/safelibero_spatial/0_level_I.pruned_init",
+                       "assets/obstacle_objects/milk_obstacle/milk_obstacle.xml", "benchmark.yaml"):
+            zf.writestr(f"vlsa-aegis-main/safelibero/libero/libero/{member}", "x")
+    command = [sys.executable, "-m", "aegis_gym.cli", "download", "--dest", str(tmp_path / "pack"),
+               "--url", archive.as_uri()]
+    out = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "pack" / "bddl_files" / "safelibero_spatial" / "0.bddl").read_text() == "x"
+    assert (tmp_path / "pack" / "benchmark.yaml").exists()
+    again = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 1
+    assert "is not empty; pass force=True (--force) to overwrite it" in again.stderr

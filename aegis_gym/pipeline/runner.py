@@ -5,8 +5,9 @@
 
 1. selects the episodes (:mod:`aegis_gym.pipeline.selection`) and drops those the run
    directory already holds (:mod:`aegis_gym.pipeline.resume`);
-2. builds the policy and calls its ``check_connection()`` (VLA clients) before any episode, so
-   an unreachable server fails fast;
+2. before any episode, builds the policy and calls its ``check_connection()`` (VLA clients),
+   asks the VLM endpoint once (``identify=vlm``) and builds the first scenario's env, so an
+   unreachable server or a bad env argument fails fast;
 3. runs the episodes in this process (``workers=1``) or in ``workers`` spawned processes, each
    building one simulator per scenario and resetting it for every episode of that scenario;
 4. appends each finished episode to ``episodes.jsonl`` (fsync'ed), its h trace to
@@ -71,9 +72,11 @@ def build_policy(settings: Mapping[str, Any]) -> Any:
 
     With the registry's ``aegis_gym.policies.make_policy`` as target, ``name`` picks the policy;
     with any other target (a user's class, ``policy._target_=my_pkg.MyPolicy``) ``name`` is only
-    the label in records and tables and is not passed on.
+    the label in records and tables and is not passed on. ``cameras`` (the observation images the
+    policy reads, which SafeLIBERO then renders) is for the env, never for the policy.
     """
     node = dict(settings["policy"])
+    node.pop("cameras", None)
     if node.get("_target_") != MAKE_POLICY:
         node.pop("name", None)
     return _instantiate(node)

@@ -10,12 +10,13 @@ tasks: [0]                    # 0..3 (goal task 3 is a different task at level I
 levels: [II]                  # I (obstacle near the target) | II (on the motion path)
 episodes: [0, 1, 2]
 horizon: null                 # policy steps; null = the suite's (300, long 550)
+data_root: null               # the SafeLIBERO data pack; null = $AEGIS_SAFELIBERO_ROOT or `aegis-gym download`'s folder
 kwargs:                       # the rest of SafeLiberoEnv's arguments
-  cameras: [agentview, robot0_eye_in_hand]
+  cameras: ${policy.cameras}   # render only what the policy reads (perception renders on demand)
   camera_size: 128
   rgb: true
   depth: false
   segmentation: false
   shadows: false
   scene_camera_size: 256      # perception frames (scene.camera_frame)
-  data_root: null             # null = $AEGIS_SAFELIBERO_ROOT or the default location
+  data_root: ${env.data_root}

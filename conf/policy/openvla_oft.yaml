@@ -1,6 +1,7 @@
 # OpenVLA-OFT served over HTTP (POST /act).
 _target_: aegis_gym.policies.make_policy
 name: openvla_oft
+cameras: [agentview, robot0_eye_in_hand]   # images the env renders for the policy (agent view + wrist)
 host: localhost
 port: 8777
 replan_steps: 8

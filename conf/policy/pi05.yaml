@@ -1,6 +1,7 @@
 # pi0.5 served by openpi's websocket server (`serve_policy.py --env LIBERO`).
 _target_: aegis_gym.policies.make_policy
 name: pi05
+cameras: [agentview, robot0_eye_in_hand]   # images the env renders for the policy (agent view + wrist)
 host: localhost
 port: 8000
 api_key_env: null          # name of an environment variable holding an API key
