@@ -1,4 +1,4 @@
-"""The CBF safety filter: the smallest change of a nominal OSC_POSE action that keeps ḣ + αh ≥ 0.
+"""The CBF safety filter: the smallest change of a nominal OSC_POSE action that keeps ḣ + α(h − margin) ≥ 0.
 
 Frames and units (DESIGN.md §5):
 
@@ -7,9 +7,11 @@ Frames and units (DESIGN.md §5):
 - The model treats one action unit as 1 m/s (translation) and 1 rad/s (rotation): ṗ = gain·R·u_v
   and the applied action is gain·R·u_v, so ṗ equals the action; likewise ω = gain·u_ω = the
   rotation action. Here u_v is the QP's velocity in the EE frame (DESIGN) and u_ω is taken in the
-  **world** frame, the frame OSC_POSE reads — the rotation sent to the controller is gain·u_ω with
-  no frame change. (DESIGN writes the row as ζRᵢu_ω but applies gain·u_ω; since W is isotropic
-  on u_ω the two agree only if ζ is world-frame and u_ω too, which is what is done here.)
+  **world** frame, the frame OSC_POSE reads: the row is gain·ζ·u_ω and the rotation sent to the
+  controller is gain·u_ω, with no frame change. DESIGN's ζ is the gradient for a world-frame
+  rotation (checked by finite differences), so DESIGN's row ζRᵢu_ω (u_ω in the EE frame) together
+  with its applied gain·u_ω (read as world frame) disagree unless Rᵢ = I. Because W is isotropic
+  on u_ω, the other consistent choice (EE-frame u_ω, applied gain·Rᵢu_ω) gives the same action.
 - The controller rotates about the end-effector site, not about the ellipsoid centre (offset
   0.08 m), so the rotation row is ζ + ℓ × η with ℓ = R·offset (see :mod:`aegis_gym.cbf.barrier`).
 - The virtual vector z of each obstacle is in the world frame.
@@ -17,15 +19,20 @@ Frames and units (DESIGN.md §5):
 The QP (decision u = [u_v, u_ω, u_z], weights W = diag(1/25 ×6, 1 ×3)) is solved in action
 coordinates x = [Δp-command, ω-command, u_z]: W becomes diag(w ×6, 1 ×3) with
 w = 1/(25·gain²) (= 1 at the default gain 0.2) and the constraint row is
-c = [η, ζ + ℓ × η, (I − zzᵀ)μ], so ``c·x + αh ≥ 0``. One obstacle: the weighted projection onto
-that half-space, x = x_ref + λW⁻¹c, λ = max(0, −(c·x_ref + αh)) / (cᵀW⁻¹c). Several obstacles:
-one row each, solved by DAQP through qpsolvers, with OSQP as a second try.
+c = [η, ζ + ℓ × η, (I − zzᵀ)μ], so ``c·x + α(h − margin) ≥ 0``, x_ref = [action[0:6], kμ]. One
+obstacle: the weighted projection onto that half-space, x = x_ref + λW⁻¹c,
+λ = max(0, −(c·x_ref + α(h − margin))) / (cᵀW⁻¹c). Several obstacles: one row each, solved by
+DAQP through qpsolvers, with OSQP as a second try. If neither returns an answer that satisfies
+the rows (infeasible rows, solver failure) or the step overflows, the fallback stops translation
+and rotation, keeps the gripper command, lets z keep climbing and reports ``feasible=False``.
+Translational mode drops the rotation block (x = [translation, u_z]).
 """
 
 from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,12 +102,15 @@ class EllipsoidCBF:
     they coincide) when the number of obstacles changes, and cleared by :meth:`reset`.
 
     Example:
-        >>> cbf = EllipsoidCBF()
-        >>> wall = Ellipsoid.sphere([0.3, 0.0, 1.0], 0.1)
+        >>> cbf = EllipsoidCBF(mode="translational")
+        >>> wall = Ellipsoid.sphere([0.2, 0.0, 1.0], 0.1)
         >>> push = np.array([1.0, 0, 0, 0, 0, 0, -1.0])  # straight at the obstacle
-        >>> safe, report = cbf.filter(push, np.zeros(3) + [0.0, 0.0, 1.08], np.array([1.0, 0, 0, 0]), [wall])
-        >>> report.intervened, bool(safe[0] < push[0]), safe[6]
-        (True, True, -1.0)
+        >>> gripper_down = np.array([1.0, 0, 0, 0])  # EE ellipsoid centre 0.08 m above the site
+        >>> safe, report = cbf.filter(push, np.array([0.0, 0.0, 0.92]), gripper_down, [wall])
+        >>> round(float(report.h[0]), 6), report.intervened  # gap 0.2 − 0.06 − 0.1
+        (0.04, True)
+        >>> safe.round(6).tolist()  # approach speed cut to α·h = 0.4; gripper kept
+        [0.4, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]
     """
 
     def __init__(
@@ -299,7 +309,9 @@ def _solve_rows(weights: np.ndarray, linear: np.ndarray, g: np.ndarray, h: np.nd
     """min ½xᵀPx + qᵀx s.t. Gx ≤ h with DAQP, then OSQP; None unless an answer satisfies the rows."""
     for solver, options in (("daqp", {}), ("osqp", {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True})):
         try:
-            x = qpsolvers.solve_qp(weights, linear, g, h, solver=solver, **options)
+            with warnings.catch_warnings():  # an infeasible step is reported in FilterReport, not logged
+                warnings.simplefilter("ignore")
+                x = qpsolvers.solve_qp(weights, linear, g, h, solver=solver, **options)
         except Exception:  # noqa: BLE001 - a solver crash is one more reason to try the next one
             x = None
         if x is not None and np.all(np.isfinite(x)) and np.all(g @ x <= h + _RESIDUAL_TOLERANCE * (1.0 + np.abs(h))):

@@ -219,18 +219,28 @@ def _solve_spd(matrix: np.ndarray, rhs: np.ndarray) -> np.ndarray:
 
 
 def mvee_reference(points: np.ndarray) -> Ellipsoid:
-    """The MVEE by a generic conic solver: ``max log det M s.t. ‖M xᵢ − g‖ ≤ 1`` (cvxpy, Clarabel).
+    """The MVEE by a generic conic solver (cvxpy + SCS): the ground truth for tests and benchmarks.
 
-    Slow (hundreds of milliseconds to seconds); the ground truth for tests and the benchmark.
-    Needs ``cvxpy`` (the ``test`` extra). Full-dimensional clouds only.
+    Solves Khachiyan's lifted form of ``max log det M s.t. ‖M xᵢ − g‖ ≤ 1``: with qᵢ = (xᵢ, 1),
+    ``max log det H s.t. qᵢᵀHqᵢ ≤ 1`` (H ≻ 0, 4×4); the slice of {q : qᵀHq ≤ 1} at q₄ = 1 is the
+    MVEE. Its constraints are linear in H, which interior-point and splitting solvers handle far
+    better than n second-order cones. The points are centred and scaled to unit spread first
+    (the MVEE is affine-equivariant). Slow (0.1 s to seconds). Needs ``cvxpy`` (the ``test``
+    extra). Full-dimensional clouds only.
     """
     import cvxpy as cp
 
     points = finite_array("points", points, (None, 3))
-    matrix, offset = cp.Variable((3, 3), PSD=True), cp.Variable(3)
-    constraints = [cp.norm(points @ matrix - offset[None, :], axis=1) <= 1.0]
-    cp.Problem(cp.Maximize(cp.log_det(matrix)), constraints).solve(solver=cp.CLARABEL)
-    inverse_radii, rotation = np.linalg.eigh(matrix.value)
+    mean, scale = points.mean(axis=0), float(points.std(axis=0).max())
+    lifted = np.hstack([(points - mean) / scale, np.ones((len(points), 1))])
+    form = cp.Variable((4, 4), PSD=True)
+    constraints = [cp.sum(cp.multiply(lifted @ form, lifted), axis=1) <= 1.0]
+    cp.Problem(cp.Maximize(cp.log_det(form)), constraints).solve(solver=cp.SCS, eps=1e-9, max_iters=100_000)
+    block, column, corner = form.value[:3, :3], form.value[:3, 3], form.value[3, 3]
+    local_center = -np.linalg.solve(block, column)
+    # xᵀBx + 2cᵀx + corner ≤ 1  ⇔  (x − x₀)ᵀB(x − x₀) ≤ 1 − corner + cᵀB⁻¹c
+    inverse_radii_sq, rotation = np.linalg.eigh(block / (1.0 - corner - column @ local_center))
     if np.linalg.det(rotation) < 0.0:
         rotation[:, -1] *= -1.0
-    return Ellipsoid(center=np.linalg.solve(matrix.value, offset.value), rotation=rotation, semi_axes=1.0 / inverse_radii)
+    return Ellipsoid(center=mean + scale * local_center, rotation=rotation,
+                     semi_axes=scale / np.sqrt(inverse_radii_sq))

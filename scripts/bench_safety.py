@@ -1,0 +1,178 @@
+"""Benchmark of the safety core: CBF filter step and MVEE fit, each against a generic-solver reference.
+
+Prints ONE JSON object. Filter: per-step wall time called in a tight loop on one intervening
+state (warm caches: the number the ≤ 10 µs target refers to) and over kinematic rollouts in
+which a nominal controller drives through the obstacles (all steps, and the steps where the
+filter intervened; other work between calls leaves caches cold, so these run slower);
+on the intervening steps the same QP is also built and solved per step with cvxpy + OSQP and
+with qpsolvers + DAQP (DESIGN's coordinates, :mod:`aegis_gym.cbf.reference`). MVEE: ``fit_mvee``
+against the cvxpy log-det reference on the same clouds (noisy box surfaces, like a depth scan).
+
+Usage: ``python scripts/bench_safety.py [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import numpy as np
+
+from aegis_gym.cbf import EllipsoidCBF, barrier
+from aegis_gym.cbf.reference import design_qp
+from aegis_gym.geometry import Ellipsoid, axis_angle_to_matrix, fit_mvee, matrix_to_quat
+from aegis_gym.geometry.mvee import mvee_reference
+
+GRIPPER_DOWN = np.diag([1.0, -1.0, -1.0])
+FILTER_TARGET_US = 10.0
+MVEE_TARGET_MS = 3.0
+
+
+def percentiles(samples_s: list[float], scale: float) -> dict[str, float]:
+    values = np.asarray(samples_s) * scale
+    return {"median": round(float(np.median(values)), 3), "p99": round(float(np.percentile(values, 99)), 3),
+            "min": round(float(values.min()), 3), "n": int(values.size)}
+
+
+def rollouts(mode: str, obstacle_count: int, episodes: int, rng: np.random.Generator) -> tuple[list[float], list]:
+    """Run the filter in its kinematic model; return every step's time and the intervening states."""
+    times, active_states = [], []
+    for _ in range(episodes):
+        cbf = EllipsoidCBF(mode=mode)
+        position = np.array([0.0, 0.0, 1.0])
+        rotation = axis_angle_to_matrix(rng.normal(size=3) * 0.5) @ GRIPPER_DOWN
+        goal = np.array([0.6, 0.0, 1.0]) + rng.normal(size=3) * 0.05
+        obstacles = [Ellipsoid(center=position + (goal - position) * rng.uniform(0.4, 0.6) + rng.normal(size=3) * 0.03,
+                               rotation=axis_angle_to_matrix(rng.normal(size=3)), semi_axes=rng.uniform(0.02, 0.08, 3))
+                     for _ in range(obstacle_count)]
+        for _ in range(60):
+            action = np.concatenate([np.clip(3.0 * (goal - position), -1.0, 1.0), rng.uniform(-0.2, 0.2, 3), [-1.0]])
+            quat = matrix_to_quat(rotation)
+            z_before = cbf.virtual_states
+            start = time.perf_counter()
+            safe, report = cbf.filter(action, position, quat, obstacles)
+            times.append(time.perf_counter() - start)
+            if report.intervened and report.feasible and not np.isnan(z_before).any():
+                active_states.append((times[-1], action, position, quat, obstacles, z_before, cbf))
+            position = position + cbf.dt * safe[:3]
+            rotation = axis_angle_to_matrix(cbf.dt * safe[3:6]) @ rotation
+    return times, active_states
+
+
+def hot_loop_times(state: tuple, mode: str, repeats: int) -> tuple[list[float], float]:
+    """The filter called repeatedly on one intervening state (warm caches): times and share intervened."""
+    _, action, position, quat, obstacles, _, _ = state
+    cbf = EllipsoidCBF(mode=mode)
+    times, intervened = [], 0
+    for _ in range(repeats):
+        start = time.perf_counter()
+        _, report = cbf.filter(action, position, quat, obstacles)
+        times.append(time.perf_counter() - start)
+        intervened += report.intervened
+    return times, intervened / repeats
+
+
+def reference_times(states: list, mode: str, backend: str, limit: int) -> list[float]:
+    """Per-step time of building and solving DESIGN's QP from scratch (barrier evaluation included)."""
+    times = []
+    for _, action, position, quat, obstacles, z_before, cbf in states[:limit]:
+        start = time.perf_counter()
+        ee = cbf.ee_ellipsoid(position, quat)
+        values = [barrier(ee, obstacle, z, pivot=position) for obstacle, z in zip(obstacles, z_before)]
+        design_qp(action, ee.rotation, values, list(z_before), mode=mode, backend=backend)
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def box_surface_cloud(count: int, rng: np.random.Generator) -> np.ndarray:
+    """Points on the faces of a rotated 8×6×20 cm box with 1 mm noise (a depth-scan stand-in)."""
+    unit = rng.uniform(-1.0, 1.0, size=(count, 3))
+    face = rng.integers(0, 3, size=count)
+    unit[np.arange(count), face] = np.sign(unit[np.arange(count), face])
+    points = unit * [0.04, 0.03, 0.10] + rng.normal(scale=1e-3, size=(count, 3))
+    return points @ axis_angle_to_matrix(rng.normal(size=3)).T + [0.5, 0.1, 0.9]
+
+
+def bench_filter(quick: bool, rng: np.random.Generator) -> dict:
+    episodes = 10 if quick else 60
+    reference_limit = 30 if quick else 150
+    results = {}
+    for mode in ("full", "translational"):
+        for count in (1, 4):
+            times, states = rollouts(mode, count, episodes, rng)
+            active_times = [state[0] for state in states]
+            loop_times, loop_share = hot_loop_times(states[0], mode, 500 if quick else 5000)
+            cvxpy_times = reference_times(states, mode, "cvxpy", reference_limit // 3)
+            qpsolvers_times = reference_times(states, mode, "qpsolvers", reference_limit)
+            filter_active = percentiles(active_times, 1e6)
+            cvxpy_stats, qpsolvers_stats = percentiles(cvxpy_times, 1e6), percentiles(qpsolvers_times, 1e6)
+            results[f"{mode}_{count}_obstacle{'s' if count > 1 else ''}"] = {
+                "filter_hot_loop_us": percentiles(loop_times, 1e6),
+                "hot_loop_intervening_share": round(loop_share, 3),
+                "filter_all_steps_us": percentiles(times, 1e6),
+                "filter_intervening_steps_us": filter_active,
+                "intervening_share": round(len(states) / len(times), 3),
+                "cvxpy_osqp_per_step_us": cvxpy_stats,
+                "qpsolvers_daqp_per_step_us": qpsolvers_stats,
+                "speedup_vs_cvxpy_osqp": round(cvxpy_stats["median"] / filter_active["median"], 1),
+                "speedup_vs_qpsolvers_daqp": round(qpsolvers_stats["median"] / filter_active["median"], 1),
+            }
+    return results
+
+
+def bench_mvee(quick: bool, rng: np.random.Generator) -> dict:
+    results = {}
+    for count in (1000, 5000, 20000):
+        points = box_surface_cloud(count, rng)
+        repeats = 5 if quick else 30
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            ellipsoid = fit_mvee(points)
+            times.append(time.perf_counter() - start)
+        reference_repeats = 1 if quick or count > 1000 else 3
+        reference_times_s = []
+        for _ in range(reference_repeats):
+            start = time.perf_counter()
+            reference = mvee_reference(points)
+            reference_times_s.append(time.perf_counter() - start)
+        fit_stats = percentiles(times, 1e3)
+        results[str(count)] = {
+            "fit_mvee_ms": fit_stats,
+            "cvxpy_logdet_ms": percentiles(reference_times_s, 1e3),
+            "speedup": round(float(np.median(reference_times_s) * 1e3 / fit_stats["median"]), 1),
+            "volume_ratio": float(ellipsoid.volume / reference.volume),
+            "all_points_enclosed": bool(ellipsoid.contains(points).all()),
+        }
+    return results
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer rollouts and repeats (a smoke run)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    rng = np.random.default_rng(args.seed)
+    filter_results = bench_filter(args.quick, rng)
+    mvee_results = bench_mvee(args.quick, rng)
+    one_obstacle = [filter_results[f"{mode}_1_obstacle"]["filter_hot_loop_us"]["median"]
+                    for mode in ("full", "translational")]
+    report = {
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "processor": platform.processor()},
+        "filter": filter_results,
+        "mvee": mvee_results,
+        "targets": {
+            "filter_one_obstacle_median_us": FILTER_TARGET_US,
+            "filter_one_obstacle_met": bool(max(one_obstacle) <= FILTER_TARGET_US),
+            "mvee_5000_points_median_ms": MVEE_TARGET_MS,
+            "mvee_5000_points_met": bool(mvee_results["5000"]["fit_mvee_ms"]["median"] <= MVEE_TARGET_MS),
+        },
+    }
+    print(json.dumps(report))
+
+
+if __name__ == "__main__":
+    main()
