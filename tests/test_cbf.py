@@ -346,6 +346,7 @@ def test_infeasible_rows_fall_back_to_stopping_without_raising() -> None:
     np.testing.assert_array_equal(safe, [0, 0, 0, 0, 0, 0, 0.6])
 
 
+@pytest.mark.filterwarnings("ignore:overflow:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
 def test_numerical_failure_in_one_row_falls_back() -> None:
     cbf = EllipsoidCBF()
     huge = Ellipsoid(center=[0.0, 0.0, 3e160], rotation=np.eye(3), semi_axes=[1e160, 1e160, 1e160])
