@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -267,3 +268,22 @@ def test_every_preset_runs_one_short_safelibero_episode(tmp_path, preset):
     summary = run(compose_config([*base, f"experiment={preset}", *TINY_SELECTION, "env.suites=[spatial]", *point]))
     assert summary["totals"] == summary["totals"] | {"episodes": 1, "errors": 0}
     assert read_jsonl(tmp_path / "episodes.jsonl")[0]["steps"] == 5
+
+
+class DyingPolicy(FlakyPolicy):
+    """Kills its own worker process on episode 1 (a simulator segfault, the OOM killer)."""
+
+    def reset(self, info):
+        if info["episode"] == 1:
+            os._exit(3)
+        super().reset(info)
+
+
+def test_a_worker_that_dies_is_replaced_and_its_episode_recorded(tmp_path):
+    cfg = toy_config(tmp_path, "policy=zero", "policy._target_=test_pipeline.DyingPolicy", "policy.name=dying",
+                     "env.episodes=0:4", "workers=2")
+    summary = run(cfg)
+    records = sorted(read_jsonl(tmp_path / "episodes.jsonl"), key=lambda r: r["episode"])
+    assert [(r["episode"], r["status"]) for r in records] == [(0, "ok"), (1, "error"), (2, "ok"), (3, "ok")]
+    assert records[1]["error"].startswith("RuntimeError: worker process died (exit code 3) during the episode")
+    assert summary["totals"]["errors"] == 1

@@ -22,7 +22,9 @@ import os
 import queue
 import sys
 import warnings
+from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -202,70 +204,115 @@ def _worker_main(settings: dict, run_dir: str, sampled: set, tasks: Any, results
     runner = EpisodeRunner(settings, run_dir, sampled)
     try:
         while (item := tasks.get()) is not None:
-            results.put(("start", worker_id, item))
-            results.put(("done", worker_id, runner.run(item)))
+            results.put((worker_id, runner.run(item)))
     finally:
         runner.close()
-        results.put(("exit", worker_id, None))
+
+
+class _Dispatcher:
+    """Hands out pending episodes, keeping a worker on the scenario whose simulator it has built.
+
+    Example:
+        >>> a, b = Scenario("s", 0, "I"), Scenario("s", 1, "I")
+        >>> d = _Dispatcher([EpisodeItem(a, 0), EpisodeItem(a, 1), EpisodeItem(b, 0)])
+        >>> first = d.next_for(None, busy={a})  # a free scenario before a busy one
+        >>> (first.scenario == b, d.next_for(b, busy=set()).episode, d.next_for(a, busy=set()).episode)
+        (True, 0, 1)
+        >>> d.next_for(a, busy=set()) is None
+        True
+    """
+
+    def __init__(self, pending: Sequence[EpisodeItem]) -> None:
+        self._items: dict[Scenario, deque[EpisodeItem]] = {}
+        for item in pending:
+            self._items.setdefault(item.scenario, deque()).append(item)
+
+    def next_for(self, current: Scenario | None, busy: set[Scenario]) -> EpisodeItem | None:
+        """The next episode for a worker holding ``current``; ``busy``: scenarios other workers hold."""
+        if self._items.get(current):
+            return self._items[current].popleft()
+        left = [scenario for scenario, items in self._items.items() if items]
+        if not left:
+            return None
+        free = [scenario for scenario in left if scenario not in busy]
+        return self._items[(free or left)[0]].popleft()
+
+
+@dataclass
+class _Worker:
+    process: Any
+    tasks: Any
+    scenario: Scenario | None = None
+    item: EpisodeItem | None = None
 
 
 def _run_in_workers(
     settings: dict, run_dir: Path, sampled: set, pending: Sequence[EpisodeItem], workers: int
 ) -> Iterator[tuple[dict[str, Any], dict[str, Any] | None]]:
-    """Episodes in ``workers`` spawned processes; a worker that dies is replaced and its episode recorded."""
+    """Episodes in ``workers`` spawned processes, results back to this (the only writing) process.
+
+    The parent assigns every episode itself, so it always knows what a worker holds: a worker
+    that dies (a simulator segfault, the OOM killer) is replaced and its episode recorded as an
+    error.
+    """
     context = mp.get_context("spawn")
-    tasks, results = context.Queue(), context.Queue()
-    for item in pending:
-        tasks.put(item)
-    for _ in range(workers):
-        tasks.put(None)
-    processes: dict[int, Any] = {}
-    in_flight: dict[int, EpisodeItem] = {}
+    results = context.Queue()
+    dispatcher = _Dispatcher(pending)
+    pool: dict[int, _Worker] = {}
+    method = method_names(settings)
+
+    def give(worker: _Worker) -> None:
+        busy = {w.scenario for w in pool.values() if w is not worker and w.item is not None}
+        worker.item = dispatcher.next_for(worker.scenario, busy)
+        if worker.item is not None:
+            worker.scenario = worker.item.scenario
+        worker.tasks.put(worker.item)
 
     def start(worker_id: int) -> None:
+        tasks = context.Queue()
         process = context.Process(
             target=_worker_main, args=(settings, str(run_dir), sampled, tasks, results, worker_id), daemon=True
         )
         process.start()
-        processes[worker_id] = process
+        pool[worker_id] = worker = _Worker(process, tasks)
+        give(worker)
 
     for worker_id in range(workers):
         start(worker_id)
     next_id, restarts, remaining = workers, 0, len(pending)
-    method = method_names(settings)
     try:
         while remaining:
             try:
-                kind, worker_id, payload = results.get(timeout=RESULT_POLL_S)
+                worker_id, result = results.get(timeout=RESULT_POLL_S)
             except queue.Empty:
-                for worker_id, process in list(processes.items()):
-                    if process.is_alive():
+                for worker_id, worker in list(pool.items()):
+                    if worker.process.is_alive():
                         continue
-                    del processes[worker_id]
-                    lost = in_flight.pop(worker_id, None)
-                    if lost is not None:
-                        remaining -= 1
-                        died = RuntimeError(f"worker process died (exit code {process.exitcode}) during the episode")
-                        record = new_record(lost, method, episode_seed(int(settings["seed"]), lost))
-                        yield mark_failed(record, died), None
-                    if process.exitcode != 0 and remaining:
-                        restarts += 1
-                        if restarts > WORKER_RESTARTS_PER_WORKER * workers:
-                            raise RuntimeError(f"{restarts} worker processes died; see their errors above") from None
+                    del pool[worker_id]
+                    if worker.item is None:
+                        continue
+                    remaining -= 1
+                    died = RuntimeError(f"worker process died (exit code {worker.process.exitcode}) during the episode")
+                    record = new_record(worker.item, method, episode_seed(int(settings["seed"]), worker.item))
+                    yield mark_failed(record, died), None
+                    restarts += 1
+                    if restarts > WORKER_RESTARTS_PER_WORKER * workers:
+                        raise RuntimeError(f"{restarts} worker processes died; see their errors above") from None
+                    if remaining:
                         start(next_id)
                         next_id += 1
                 continue
-            if kind == "start":
-                in_flight[worker_id] = payload
-            elif kind == "done":
-                in_flight.pop(worker_id, None)
-                remaining -= 1
-                yield payload
+            worker = pool[worker_id]
+            remaining -= 1
+            give(worker)
+            yield result
     finally:
-        for process in processes.values():
-            process.join(timeout=5.0)
-            if process.is_alive():
-                process.terminate()
+        for worker in pool.values():
+            if worker.item is not None and worker.process.is_alive():
+                worker.process.terminate()  # stopped early (an exception or a closed generator)
+            worker.process.join(timeout=10.0)
+            if worker.process.is_alive():
+                worker.process.terminate()
 
 
 def check_perception(settings: Mapping[str, Any]) -> None:
