@@ -78,19 +78,11 @@ def barrier_terms(
     Returns:
         ``(h, η₀, η₁, η₂, ζ₀, ζ₁, ζ₂, μ₀, μ₁, μ₂)``.
     """
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rotation
-    w0, w1, w2 = inv_semi_axes
     s00, s01, s02, s11, s12, s22 = obstacle_shape
     z0, z1, z2 = z
     e0, e1, e2 = obstacle_center[0] - center[0], obstacle_center[1] - center[1], obstacle_center[2] - center[2]
-    # a = R diag(1/q) Rᵀ z, computed in the ellipsoid's body frame.
-    b0 = (r00 * z0 + r10 * z1 + r20 * z2) * w0
-    b1 = (r01 * z0 + r11 * z1 + r21 * z2) * w1
-    b2 = (r02 * z0 + r12 * z1 + r22 * z2) * w2
-    a0 = r00 * b0 + r01 * b1 + r02 * b2
-    a1 = r10 * b0 + r11 * b1 + r12 * b2
-    a2 = r20 * b0 + r21 * b1 + r22 * b2
-    d = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+    a0, a1, a2 = _inverse_radius_times(rotation, inv_semi_axes, z0, z1, z2)
+    d = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
     sa0 = s00 * a0 + s01 * a1 + s02 * a2
     sa1 = s01 * a0 + s11 * a1 + s12 * a2
     sa2 = s02 * a0 + s12 * a1 + s22 * a2
@@ -103,13 +95,7 @@ def barrier_terms(
     g0 = e0 * inv_d - sa0 * inv_sigma + rho_d3 * a0
     g1 = e1 * inv_d - sa1 * inv_sigma + rho_d3 * a1
     g2 = e2 * inv_d - sa2 * inv_sigma + rho_d3 * a2
-    # μ = Q̄ᵢ⁻¹ g (symmetric), again through the body frame.
-    c0 = (r00 * g0 + r10 * g1 + r20 * g2) * w0
-    c1 = (r01 * g0 + r11 * g1 + r21 * g2) * w1
-    c2 = (r02 * g0 + r12 * g1 + r22 * g2) * w2
-    m0 = r00 * c0 + r01 * c1 + r02 * c2
-    m1 = r10 * c0 + r11 * c1 + r12 * c2
-    m2 = r20 * c0 + r21 * c1 + r22 * c2
+    m0, m1, m2 = _inverse_radius_times(rotation, inv_semi_axes, g0, g1, g2)  # μ = Q̄ᵢ⁻¹g
     n0, n1, n2 = -a0 * inv_d, -a1 * inv_d, -a2 * inv_d
     l0, l1, l2 = lever
     # ζ = μ × z − g × a + ℓ × η
@@ -117,6 +103,18 @@ def barrier_terms(
     k1 = (m2 * z0 - m0 * z2) - (g2 * a0 - g0 * a2) + (l2 * n0 - l0 * n2)
     k2 = (m0 * z1 - m1 * z0) - (g0 * a1 - g1 * a0) + (l0 * n1 - l1 * n0)
     return h, n0, n1, n2, k0, k1, k2, m0, m1, m2
+
+
+def _inverse_radius_times(
+    rotation: tuple[float, ...], inv_semi_axes: tuple[float, float, float], v0: float, v1: float, v2: float
+) -> tuple[float, float, float]:
+    """Q̄ᵢ⁻¹v = R diag(1/q) Rᵀ v, through the ellipsoid's body frame."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rotation
+    w0, w1, w2 = inv_semi_axes
+    b0 = (r00 * v0 + r10 * v1 + r20 * v2) * w0
+    b1 = (r01 * v0 + r11 * v1 + r21 * v2) * w1
+    b2 = (r02 * v0 + r12 * v1 + r22 * v2) * w2
+    return r00 * b0 + r01 * b1 + r02 * b2, r10 * b0 + r11 * b1 + r12 * b2, r20 * b0 + r21 * b1 + r22 * b2
 
 
 def shape_entries(obstacle: Ellipsoid) -> tuple[float, ...]:
