@@ -35,6 +35,8 @@ resume:
     - env.tasks
     - env.levels
     - env.episodes
+    - env.data_root
+    - env.kwargs.data_root
     - policy.host
     - policy.port
     - policy.api_key_env

@@ -5,7 +5,7 @@ one JSON object: for each filter (``none``, ``aegis``) the wall time and episode
 1 and 2 worker processes, the parallel efficiency ``eph(2) / (2 · eph(1))``, and the projected
 time of the full 1 600-episode protocol at the best rate.
 
-    python scripts/bench_pipeline.py                    # SafeLIBERO, scripted expert, 4 episodes per setting
+    python scripts/bench_pipeline.py                    # SafeLIBERO, scripted expert, 6 episodes per setting
     python scripts/bench_pipeline.py --env toy --policy random --episodes 20
 """
 
@@ -43,7 +43,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", choices=("safelibero", "toy"), default="safelibero")
     parser.add_argument("--policy", default="scripted")
-    parser.add_argument("--episodes", type=int, default=4, help="episodes per setting (spread over the workers)")
+    parser.add_argument("--episodes", type=int, default=6, help="episodes per setting (spread over the workers)")
     parser.add_argument("--horizon", type=int, default=None, help="shorter episodes (default: the env's)")
     args = parser.parse_args()
     if args.episodes < 2:
