@@ -1,7 +1,7 @@
 """Benchmark of the safety core: CBF filter step and MVEE fit, each against a generic-solver reference.
 
-Prints ONE JSON object. Filter: per-step wall time called in a tight loop on one intervening
-state (warm caches: the number the ≤ 10 µs target refers to) and over kinematic rollouts in
+Prints ONE JSON object. Filter: per-step wall time called in a tight loop on one state where
+it intervenes every call (warm caches: the number the ≤ 10 µs target refers to) and over kinematic rollouts in
 which a nominal controller drives through the obstacles (all steps, and the steps where the
 filter intervened; other work between calls leaves caches cold, so these run slower);
 on the intervening steps the same QP is also built and solved per step with cvxpy + OSQP and
@@ -62,9 +62,20 @@ def rollouts(mode: str, obstacle_count: int, episodes: int, rng: np.random.Gener
     return times, active_states
 
 
-def hot_loop_times(state: tuple, mode: str, repeats: int) -> tuple[list[float], float]:
-    """The filter called repeatedly on one intervening state (warm caches): times and share intervened."""
-    _, action, position, quat, obstacles, _, _ = state
+def hot_loop_times(mode: str, obstacle_count: int, repeats: int) -> tuple[list[float], float]:
+    """The filter called repeatedly on one state that stays active (warm caches).
+
+    The EE pushes at full speed into obstacles 1 cm away whose centres line up with the EE
+    ellipsoid's, so z starts at its optimum and every call projects. Returns times and the
+    share of calls that intervened (1.0 expected).
+    """
+    position, quat = np.array([0.0, 0.0, 0.92]), matrix_to_quat(GRIPPER_DOWN)  # EE ellipsoid centred at z = 1.0
+    directions = [np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]), np.array([0.0, -1.0, 0.0]),
+                  np.array([0.0, 0.0, -1.0])][:obstacle_count]
+    reach = {0: 0.06, 1: 0.12, 2: 0.12, 3: 0.11}  # EE semi-axis along each direction
+    obstacles = [Ellipsoid.sphere(np.array([0.0, 0.0, 1.0]) + direction * (reach[index] + 0.01 + 0.05), 0.05)
+                 for index, direction in enumerate(directions)]
+    action = np.concatenate([directions[0], np.zeros(3), [-1.0]])
     cbf = EllipsoidCBF(mode=mode)
     times, intervened = [], 0
     for _ in range(repeats):
@@ -104,7 +115,7 @@ def bench_filter(quick: bool, rng: np.random.Generator) -> dict:
         for count in (1, 4):
             times, states = rollouts(mode, count, episodes, rng)
             active_times = [state[0] for state in states]
-            loop_times, loop_share = hot_loop_times(states[0], mode, 500 if quick else 5000)
+            loop_times, loop_share = hot_loop_times(mode, count, 500 if quick else 5000)
             cvxpy_times = reference_times(states, mode, "cvxpy", reference_limit // 3)
             qpsolvers_times = reference_times(states, mode, "qpsolvers", reference_limit)
             filter_active = percentiles(active_times, 1e6)

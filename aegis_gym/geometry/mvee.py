@@ -23,10 +23,11 @@ CONTAINMENT_MARGIN = 1e-9
 FLAT_RATIO = 1e-6
 """A principal direction whose RMS spread is below this fraction of the largest one is flat."""
 
-_NEWTON_STEPS = 8
-"""Most Newton steps on the support between two forward steps (they converge quadratically)."""
+_NEWTON_STEPS = 3
+"""Most Newton steps on the support between two forward steps (quadratic convergence; the
+final faces need the accuracy, intermediate ones only a good direction)."""
 
-_NEWTON_TOL = 1e-12
+_NEWTON_TOL = 1e-10
 """Squared Newton decrement below which the support's weights count as converged."""
 
 _RIDGE = 1e-12
@@ -163,7 +164,6 @@ def _mvee_weights(points: np.ndarray, tol: float, max_iter: int) -> np.ndarray:
     """
     count, dim = points.shape
     lifted = np.hstack([points, np.ones((count, 1))])
-    lifted_t = np.ascontiguousarray(lifted.T)
     size = dim + 1.0
     identity = np.eye(dim + 1)
     bound = (1.0 + tol) * size
@@ -172,11 +172,14 @@ def _mvee_weights(points: np.ndarray, tol: float, max_iter: int) -> np.ndarray:
     for _ in range(max_iter):
         for _newton in range(_NEWTON_STEPS):
             basis = lifted[support]
-            coupling = basis @ _solve_spd(lifted_t[:, support] @ (basis * weights[:, None]), basis.T)
+            basis_t = basis.T
+            coupling = basis @ _solve_spd(basis_t @ (basis * weights[:, None]), basis_t)
             hessian = coupling * coupling
             hessian.flat[:: len(support) + 1] += _RIDGE * hessian.max()
             gradient = coupling.diagonal()
-            solved = _solve_spd(hessian, np.stack([gradient, np.ones_like(gradient)], axis=1))
+            rhs = np.ones((len(support), 2))
+            rhs[:, 0] = gradient
+            solved = _solve_spd(hessian, rhs)
             direction = solved[:, 0] - (solved[:, 0].sum() / solved[:, 1].sum()) * solved[:, 1]
             decrement_sq = float(direction @ gradient)
             step = 1.0 if decrement_sq < 0.25 else 1.0 / (1.0 + np.sqrt(decrement_sq))
@@ -192,7 +195,7 @@ def _mvee_weights(points: np.ndarray, tol: float, max_iter: int) -> np.ndarray:
             if decrement_sq < _NEWTON_TOL:
                 break
         basis = lifted[support]
-        inverse = _solve_spd(lifted_t[:, support] @ (basis * weights[:, None]), identity)
+        inverse = _solve_spd(basis.T @ (basis * weights[:, None]), identity)
         leverage = ((lifted @ inverse) * lifted).sum(axis=1)
         forward = int(leverage.argmax())
         kappa = leverage[forward]
