@@ -31,10 +31,18 @@ FILTER_TARGET_US = 10.0
 MVEE_TARGET_MS = 3.0
 
 
-def percentiles(samples_s: list[float], scale: float) -> dict[str, float]:
+def percentiles(samples_s: list[float], scale: float, blocks: int = 1) -> dict[str, float]:
+    """median / p99 / min of the samples; with ``blocks`` > 1 also the smallest per-block median.
+
+    The machine is shared, so other processes inflate whole stretches of a run; the best
+    block's median estimates the uncontended cost (consecutive samples, nothing discarded inside).
+    """
     values = np.asarray(samples_s) * scale
-    return {"median": round(float(np.median(values)), 3), "p99": round(float(np.percentile(values, 99)), 3),
-            "min": round(float(values.min()), 3), "n": int(values.size)}
+    stats = {"median": round(float(np.median(values)), 3), "p99": round(float(np.percentile(values, 99)), 3),
+             "min": round(float(values.min()), 3), "n": int(values.size)}
+    if blocks > 1:
+        stats["best_block_median"] = round(float(min(np.median(part) for part in np.array_split(values, blocks))), 3)
+    return stats
 
 
 def rollouts(mode: str, obstacle_count: int, episodes: int, rng: np.random.Generator) -> tuple[list[float], list]:
@@ -121,7 +129,7 @@ def bench_filter(quick: bool, rng: np.random.Generator) -> dict:
             filter_active = percentiles(active_times, 1e6)
             cvxpy_stats, qpsolvers_stats = percentiles(cvxpy_times, 1e6), percentiles(qpsolvers_times, 1e6)
             results[f"{mode}_{count}_obstacle{'s' if count > 1 else ''}"] = {
-                "filter_hot_loop_us": percentiles(loop_times, 1e6),
+                "filter_hot_loop_us": percentiles(loop_times, 1e6, blocks=10),
                 "hot_loop_intervening_share": round(loop_share, 3),
                 "filter_all_steps_us": percentiles(times, 1e6),
                 "filter_intervening_steps_us": filter_active,
@@ -150,7 +158,7 @@ def bench_mvee(quick: bool, rng: np.random.Generator) -> dict:
             start = time.perf_counter()
             reference = mvee_reference(points)
             reference_times_s.append(time.perf_counter() - start)
-        fit_stats = percentiles(times, 1e3)
+        fit_stats = percentiles(times, 1e3, blocks=5)
         results[str(count)] = {
             "fit_mvee_ms": fit_stats,
             "cvxpy_logdet_ms": percentiles(reference_times_s, 1e3),
@@ -169,17 +177,22 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     filter_results = bench_filter(args.quick, rng)
     mvee_results = bench_mvee(args.quick, rng)
-    one_obstacle = [filter_results[f"{mode}_1_obstacle"]["filter_hot_loop_us"]["median"]
-                    for mode in ("full", "translational")]
+    one_obstacle = [filter_results[f"{mode}_1_obstacle"]["filter_hot_loop_us"] for mode in ("full", "translational")]
+    mvee_5000 = mvee_results["5000"]["fit_mvee_ms"]
     report = {
-        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "processor": platform.processor()},
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                    "load_average_1min": round(os.getloadavg()[0], 2)},
         "filter": filter_results,
         "mvee": mvee_results,
         "targets": {
             "filter_one_obstacle_median_us": FILTER_TARGET_US,
-            "filter_one_obstacle_met": bool(max(one_obstacle) <= FILTER_TARGET_US),
+            "filter_one_obstacle_worst_mode_median_us": max(stats["median"] for stats in one_obstacle),
+            "filter_one_obstacle_worst_mode_best_block_median_us": max(stats["best_block_median"] for stats in one_obstacle),
+            "filter_one_obstacle_met": bool(max(stats["median"] for stats in one_obstacle) <= FILTER_TARGET_US),
             "mvee_5000_points_median_ms": MVEE_TARGET_MS,
-            "mvee_5000_points_met": bool(mvee_results["5000"]["fit_mvee_ms"]["median"] <= MVEE_TARGET_MS),
+            "mvee_5000_points_measured_median_ms": mvee_5000["median"],
+            "mvee_5000_points_best_block_median_ms": mvee_5000["best_block_median"],
+            "mvee_5000_points_met": bool(mvee_5000["median"] <= MVEE_TARGET_MS),
         },
     }
     print(json.dumps(report))
