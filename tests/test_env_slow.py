@@ -122,7 +122,7 @@ def test_scene_interface_frames_masks_and_corners(spatial_env):
     v, u = np.nonzero(mask)
     z = frame.depth[v, u]
     k_inv = np.linalg.inv(frame.intrinsics)
-    cam = (k_inv @ np.stack([u + 0.5, v + 0.5, np.ones_like(u, dtype=float)])) * z
+    cam = (k_inv @ np.stack([u, v, np.ones_like(u)]).astype(float)) * z
     world = (frame.cam_to_world[:3, :3] @ cam).T + frame.cam_to_world[:3, 3]
     assert np.linalg.norm(world.mean(axis=0)[:2] - info["obstacle"]["position"][:2]) < 0.05
     corners = scene.obstacle_geom_corners(name)

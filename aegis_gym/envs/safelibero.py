@@ -469,11 +469,21 @@ class SafeLiberoScene:
         return CameraFrame(
             name=camera,
             depth=depth,
-            intrinsics=camera_utils.get_camera_intrinsic_matrix(self.sim, camera, h, w),
+            intrinsics=self.intrinsics(camera, h, w),
             cam_to_world=camera_utils.get_camera_extrinsic_matrix(self.sim, camera),
             rgb=rgb_img,
             segmentation=seg_img,
         )
+
+    def intrinsics(self, camera: str, height: int, width: int) -> np.ndarray:
+        """Pinhole K with pixel centres at integer (column, row) indices.
+
+        robosuite's ``get_camera_intrinsic_matrix`` puts the principal point at (W/2, H/2), which is
+        right for pixel *corners*; back-projecting integer pixel indices needs ((W-1)/2, (H-1)/2).
+        """
+        fovy = np.deg2rad(self.sim.model.cam_fovy[self.sim.model.camera_name2id(camera)])
+        focal = 0.5 * height / np.tan(fovy / 2)
+        return np.array([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]])
 
     def obstacle_mask(self, frame: CameraFrame, obstacle: str) -> np.ndarray:
         if frame.segmentation is None:

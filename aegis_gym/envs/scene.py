@@ -25,7 +25,8 @@ class CameraFrame:
     Attributes:
         name: camera name.
         depth: (H, W) float array, metres along the optical axis, upright image.
-        intrinsics: (3, 3) pinhole matrix K for the upright image (u = column, v = row).
+        intrinsics: (3, 3) pinhole matrix K for the upright image (u = column, v = row, pixel
+            centres at integer indices).
         cam_to_world: (4, 4) homogeneous transform of the camera frame (x right, y down,
             z forward: the OpenCV convention) to world coordinates.
         rgb: optional (H, W, 3) uint8 upright image.

@@ -2,8 +2,10 @@
 
 It reads the BDDL goal and privileged object poses from the SafeLIBERO scene and executes
 waypoint pick-and-place with OSC_POSE deltas: approach above, descend, grasp, lift, transport at a
-fixed height, descend, release, retreat; two goal objects are handled in sequence (long suite); the
-goal suite's drawer task first pulls the top drawer open. It never looks at obstacles, so it plays
+fixed height, descend, release, retreat; two goal objects are handled in sequence (long suite). It
+does not open drawers: the goal suite's drawer task (level I, task 3) is out of its reach, because
+the top drawer's handle sits under the cabinet's overhanging top, where a vertical gripper cannot
+hook it. It never looks at obstacles, so it plays
 the part of a strong but safety-blind VLA: the safety layer's effect is measurable offline.
 """
 
@@ -91,11 +93,8 @@ class ScriptedExpert(Policy):
         _, quat = self._scene.ee_pose()
         self._target_rotation = quat_to_matrix(quat)
         self._plan = []
-        goals = self._scene.goal_predicates()
-        if any(region.endswith("top_region") and "cabinet" in region for _, _, region in goals):
-            self._plan.append(("open_drawer", goals[0][2]))
-        for predicate, obj, target in goals:
-            self._plan.append(("pick_place", obj, target, predicate))
+        for predicate, obj, target in self._scene.goal_predicates():
+            self._plan.append((obj, target, predicate))
         self._waypoints: list[Waypoint] = []
         self._steps_in_waypoint = 0
         self._still_steps = 0
@@ -103,9 +102,7 @@ class ScriptedExpert(Policy):
 
     # ------------------------------------------------------------------ planning
     def _expand(self, task) -> list[Waypoint]:
-        if task[0] == "open_drawer":
-            return self._drawer_waypoints(task[1])
-        _, obj, target, predicate = task
+        obj, target, predicate = task
         return self._pick_place_waypoints(obj, target, predicate)
 
     def _grasp_point(self, obj: str) -> tuple[np.ndarray, float]:
@@ -161,17 +158,6 @@ class ScriptedExpert(Policy):
             return self._scene.region_position(target)[:2]
         except ValueError:
             return (bounds[0, :2] + bounds[1, :2]) / 2
-
-    def _drawer_waypoints(self, region: str) -> list[Waypoint]:
-        handle = self._scene.region_position(region.replace("_top_region", "_top_handle"))
-        return [
-            Waypoint(handle + np.array([-0.08, 0, 0.0]), OPEN, tolerance=0.015),
-            Waypoint(handle, OPEN, tolerance=0.008),
-            Waypoint(handle, CLOSE, hold_steps=12),
-            Waypoint(handle + np.array([-0.18, 0, 0.0]), CLOSE, tolerance=0.015, max_steps=100),
-            Waypoint(handle + np.array([-0.18, 0, 0.0]), OPEN, hold_steps=6),
-            Waypoint(handle + np.array([-0.18, 0, 0.12]), OPEN, tolerance=0.03),
-        ]
 
     # ------------------------------------------------------------------ control
     def act(self, obs: dict[str, Any], info: dict[str, Any]) -> np.ndarray:
