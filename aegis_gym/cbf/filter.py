@@ -294,7 +294,7 @@ class EllipsoidCBF:
         translation_rotation = solution[:motion].tolist() + ([] if self._full else [0.0, 0.0, 0.0])
         # ż = (I − zzᵀ)u_z; the part of u_z along the tangent row is what moves z.
         rates = []
-        for index, (_, z, tangent) in enumerate(rows):
+        for index, (_, _, tangent) in enumerate(rows):
             u_z = solution[motion + 3 * index: motion + 3 * index + 3]
             tangent_sq = sum(value * value for value in tangent)
             rates.append(float(u_z @ tangent) / tangent_sq if tangent_sq > 0.0 else self.k)

@@ -38,7 +38,7 @@ def fit_mvee(points: np.ndarray, *, min_semi_axis: float = 0.005, tol: float = 1
     """Fit the minimum-volume ellipsoid that contains every point.
 
     Steps: principal axes → convex-hull vertices → dual weights (:func:`_mvee_weights`) until
-    ``max ωᵢ ≤ (1 + tol)(d + 1)`` (the volume is then within a factor ``(1 + tol)^(d/2)`` of
+    ``max ωᵢ ≤ (1 + tol)(d + 1)`` (duality bounds the volume by ``(1 + tol)^((d+1)/2)`` times
     the optimum) → exact rescale so that ``max (xᵢ − c)ᵀA(xᵢ − c) = 1`` over *all* input points →
     every semi-axis raised to at least ``min_semi_axis`` → growth by ``1 + 1e-9`` so that
     :meth:`Ellipsoid.contains` holds for every input point despite rounding.
