@@ -1,0 +1,212 @@
+"""CBFActionWrapper: what reaches the base env, the recorded barrier values, pass-through and errors."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import aegis_gym
+from aegis_gym.cbf import EllipsoidCBF
+from aegis_gym.envs.toy import ToyEllipsoidEnv
+from aegis_gym.geometry import Ellipsoid, contact_function
+from aegis_gym.wrappers import CBFActionWrapper, EllipsoidFitWrapper, ObstacleGroundingWrapper
+
+CBF_TYPES = {
+    "h": np.ndarray,
+    "h_min": float,
+    "intervened": bool,
+    "feasible": bool,
+    "nominal_action": np.ndarray,
+    "safe_action": np.ndarray,
+    "correction_norm": float,
+    "solve_us": float,
+    "active": bool,
+    "intervention_count": int,
+    "enforced": bool,
+}
+
+
+class EchoToy(ToyEllipsoidEnv):
+    """The toy env, echoing the action it received in ``info["received_action"]``."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        info["received_action"] = np.array(action, dtype=np.float64)
+        return obs, reward, terminated, truncated, info
+
+
+class TrueEllipsoids(gym.Wrapper):
+    """A privileged ``info["ellipsoids"]`` producer: the toy's real active obstacle (or none)."""
+
+    def __init__(self, env: gym.Env, with_obstacle: bool = True) -> None:
+        super().__init__(env)
+        self.with_obstacle = with_obstacle
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        return obs, self._write(info)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated, truncated, self._write(info)
+
+    def _write(self, info):
+        toy = self.env.unwrapped
+        obstacles = [toy._obstacle(0)] if self.with_obstacle else []
+        ee = toy.ee_ellipsoid()
+        info["ellipsoids"] = {
+            "count": len(obstacles),
+            "center": np.array([o.center for o in obstacles]).reshape(-1, 3),
+            "rotation": np.array([o.rotation for o in obstacles]).reshape(-1, 3, 3),
+            "semi_axes": np.array([o.semi_axes for o in obstacles]).reshape(-1, 3),
+            "ee_center": ee.center.copy(),
+            "ee_rotation": ee.rotation.copy(),
+            "ee_semi_axes": ee.semi_axes.copy(),
+            "fit_ms": 0.0,
+        }
+        return info
+
+
+def check_types(info: dict) -> None:
+    assert {key: type(value) for key, value in info["cbf"].items()} == CBF_TYPES
+    assert info["cbf"]["nominal_action"].shape == info["cbf"]["safe_action"].shape == (7,)
+    assert info["cbf"]["h"].dtype == np.float64 and info["cbf"]["h"].shape == (info["ellipsoids"]["count"],)
+
+
+@pytest.mark.parametrize("mode", ["full", "translational"])
+def test_the_safe_action_reaches_the_base_env_and_keeps_the_true_obstacle_clear(mode):
+    env = CBFActionWrapper(TrueEllipsoids(EchoToy(level="II")), mode=mode)
+    toy = env.unwrapped
+    _, info = env.reset(seed=0)
+    check_types(info)
+    corrected = 0
+    for _ in range(150):
+        nominal = toy.nominal_action()
+        _, _, terminated, truncated, info = env.step(nominal)
+        check_types(info)
+        cbf = info["cbf"]
+        np.testing.assert_array_equal(info["received_action"], cbf["safe_action"])
+        np.testing.assert_array_equal(cbf["nominal_action"], nominal)
+        assert cbf["h_min"] >= 0.0 and cbf["feasible"] and cbf["active"]
+        assert np.all(np.abs(cbf["safe_action"]) <= 1.0)
+        assert contact_function(toy.ee_ellipsoid(), toy._obstacle(0)) > 1.0 and not toy.obstacle_contacts()
+        if cbf["intervened"]:
+            corrected += 1
+            assert cbf["correction_norm"] == pytest.approx(np.linalg.norm(cbf["safe_action"] - nominal))
+            assert not np.array_equal(cbf["safe_action"], nominal)
+            if mode == "translational":
+                np.testing.assert_array_equal(cbf["safe_action"][3:6], 0.0)
+        else:
+            np.testing.assert_array_equal(cbf["safe_action"], nominal)
+        assert cbf["intervention_count"] == corrected
+        if terminated or truncated:
+            break
+    assert corrected > 10 and info["is_success"]  # it went around, not through
+
+
+def test_recorded_h_is_the_value_before_the_step_and_reset_h_starts_it():
+    env = CBFActionWrapper(TrueEllipsoids(ToyEllipsoidEnv(level="II")), mode="full", alpha=5.0, k=8.0)
+    toy = env.unwrapped
+    _, info = env.reset(seed=2)
+    shadow = EllipsoidCBF(mode="full", alpha=5.0, k=8.0, ee_semi_axes=toy.ee_semi_axes, ee_offset=toy.ee_offset)
+    reset_h = info["cbf"]["h"]
+    assert info["cbf"]["active"] is False and info["cbf"]["intervention_count"] == 0
+    for step in range(60):
+        nominal = toy.nominal_action()
+        position, quat = toy.ee_pose()
+        expected, report = shadow.filter(nominal, position, quat, [toy._obstacle(0)])
+        _, _, _, _, info = env.step(nominal)
+        np.testing.assert_allclose(info["cbf"]["h"], report.h, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(info["cbf"]["safe_action"], np.clip(expected, -1, 1), rtol=0, atol=1e-12)
+        if step == 0:
+            np.testing.assert_allclose(info["cbf"]["h"], reset_h, rtol=0, atol=1e-12)
+    assert info["cbf"]["intervention_count"] > 0
+
+
+def test_enforce_false_measures_but_applies_the_nominal_action():
+    env = CBFActionWrapper(TrueEllipsoids(EchoToy(level="II")), enforce=False)
+    toy = env.unwrapped
+    env.reset(seed=0)
+    differs = 0
+    for _ in range(40):
+        nominal = toy.nominal_action()
+        _, _, _, _, info = env.step(nominal)
+        np.testing.assert_array_equal(info["received_action"], nominal)
+        assert info["cbf"]["enforced"] is False
+        differs += not np.array_equal(info["cbf"]["safe_action"], nominal)
+    assert differs > 0 and info["cbf"]["intervention_count"] == differs
+    assert min(info["cbf"]["h"]) < 0.0  # nothing stopped it
+
+
+def test_no_known_obstacle_passes_through():
+    env = CBFActionWrapper(TrueEllipsoids(EchoToy(level="II"), with_obstacle=False))
+    toy = env.unwrapped
+    _, info = env.reset(seed=0)
+    check_types(info)
+    assert info["cbf"]["h_min"] == np.inf
+    for _ in range(30):
+        nominal = toy.nominal_action()
+        _, _, _, _, info = env.step(nominal)
+        check_types(info)
+        cbf = info["cbf"]
+        assert cbf["active"] is False and cbf["intervened"] is False and cbf["h_min"] == np.inf
+        assert cbf["correction_norm"] == 0.0 and cbf["intervention_count"] == 0
+        np.testing.assert_array_equal(info["received_action"], nominal)
+        np.testing.assert_array_equal(cbf["safe_action"], nominal)
+
+
+def test_the_end_effector_ellipsoid_is_the_fit_layers():
+    env = CBFActionWrapper(EllipsoidFitWrapper(ObstacleGroundingWrapper(ToyEllipsoidEnv()), ee_semi_axes=(0.05, 0.1, 0.09), ee_offset=(0.0, 0.01, -0.07)))
+    env.reset(seed=0)
+    np.testing.assert_allclose(env.filter.ee_semi_axes, [0.05, 0.1, 0.09])
+    np.testing.assert_allclose(env.filter.ee_offset, [0.0, 0.01, -0.07], atol=1e-15)
+
+
+def test_missing_producer_and_wrong_order_raise_the_documented_error():
+    message = (
+        r"CBFActionWrapper needs info\['ellipsoids'\], which the inner env did not return: "
+        r"put EllipsoidFitWrapper \(inside ObstacleGroundingWrapper\) inside CBFActionWrapper"
+    )
+    with pytest.raises(RuntimeError, match=message):
+        CBFActionWrapper(ToyEllipsoidEnv()).reset(seed=0)
+    with pytest.raises(RuntimeError, match=message):
+        CBFActionWrapper(ObstacleGroundingWrapper(ToyEllipsoidEnv())).reset(seed=0)
+    with pytest.raises(RuntimeError, match=message):  # the CBF inside the fit layer
+        EllipsoidFitWrapper(CBFActionWrapper(ObstacleGroundingWrapper(ToyEllipsoidEnv()))).reset(seed=0)
+
+
+def test_spaces_unchanged_and_arguments_recorded():
+    base = gym.make(aegis_gym.TOY_ID)
+    env = CBFActionWrapper(TrueEllipsoids(base), mode="translational", alpha=4.0)
+    assert env.action_space == base.action_space and env.observation_space == base.observation_space
+    assert env.spec.additional_wrappers[-1].kwargs == {
+        "mode": "translational", "alpha": 4.0, "k": 10.0, "gain": 0.2, "dt": 0.05, "enforce": True,
+    }
+
+
+def test_bad_construction_raises():
+    with pytest.raises(TypeError, match=r"needs a Box action space of shape \(7,\)"):
+        CBFActionWrapper(gym.make("CartPole-v1"))
+    with pytest.raises(ValueError, match="mode must be one of"):
+        CBFActionWrapper(ToyEllipsoidEnv(), mode="rotational")
+    with pytest.raises(ValueError, match="alpha must be a finite number > 0"):
+        CBFActionWrapper(ToyEllipsoidEnv(), alpha=0.0)
+    with pytest.raises(TypeError, match="enforce must be a bool"):
+        CBFActionWrapper(ToyEllipsoidEnv(), enforce="no")
+
+
+def test_bad_action_shape_raises():
+    env = CBFActionWrapper(TrueEllipsoids(ToyEllipsoidEnv()))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"action must have shape \(7,\), got \(3,\)"):
+        env.step(np.zeros(3))
+
+
+def test_obstacles_are_rebuilt_only_when_the_fit_changes():
+    env = CBFActionWrapper(TrueEllipsoids(ToyEllipsoidEnv(level="I")))
+    env.reset(seed=1)
+    first = env._obstacles[0]
+    env.step(np.zeros(7))
+    assert env._obstacles[0] is first  # same values: the filter's per-obstacle cache stays valid
+    assert isinstance(first, Ellipsoid)
