@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import functools
+import importlib.util
+import json
 import pickle
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -181,3 +184,16 @@ def test_the_stack_runs_in_an_async_vector_env():
 )
 def test_the_stack_runs_in_an_async_vector_env_on_different_scenarios():
     run_async([0, 1], steps=1)
+
+
+def test_the_benchmark_prints_one_json_object(capsys):
+    path = Path(__file__).resolve().parents[1] / "scripts" / "bench_stack.py"
+    spec = importlib.util.spec_from_file_location("bench_stack", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    result = bench.main(["--steps", "20", "--repeats", "1"])
+    assert json.loads(capsys.readouterr().out) == result
+    toy = result["toy"]
+    assert toy["steps"] == 20 and toy["bare_step_ms"] > 0 and toy["stack_step_ms"] > 0
+    assert toy["overhead_ratio"] == pytest.approx(toy["layers_ms"] / toy["bare_step_ms"])
+    assert toy["cbf_interventions"] > 0 and "safelibero" not in result

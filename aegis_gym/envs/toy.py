@@ -244,6 +244,7 @@ class ToyEllipsoidEnv(gym.Env):
         self._names = [f"obstacle_{i}" for i in range(n_obstacles)]
         self._centers = np.zeros((n_obstacles, 3))
         self._rotations = np.tile(np.eye(3), (n_obstacles, 1, 1))
+        self._quats = np.tile([0.0, 0.0, 0.0, 1.0], (n_obstacles, 1))
         self._semi_axes = np.full((n_obstacles, 3), 0.05)
         self._ee_pos = np.zeros(3)
         self._ee_quat = HOME_QUAT.copy()
@@ -305,7 +306,9 @@ class ToyEllipsoidEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         action = self._check_action(action)
         self._ee_pos = np.clip(self._ee_pos + self.step_length * action[:3], REACH_BOX[:, 0], REACH_BOX[:, 1])
-        self._ee_quat = matrix_to_quat(axis_angle_to_matrix(self.step_angle * action[3:6]) @ quat_to_matrix(self._ee_quat))
+        if np.any(action[3:6]):
+            turn = axis_angle_to_matrix(self.step_angle * action[3:6])
+            self._ee_quat = matrix_to_quat(turn @ quat_to_matrix(self._ee_quat))
         target = -GRIPPER_OPEN if action[6] > 0.0 else GRIPPER_OPEN
         finger = self._gripper[0] + np.clip(target - self._gripper[0], -GRIPPER_RATE, GRIPPER_RATE)
         self._gripper = np.array([finger, -finger]).clip(-GRIPPER_OPEN, GRIPPER_OPEN)
@@ -330,6 +333,7 @@ class ToyEllipsoidEnv(gym.Env):
         lateral = np.array([-path[1], path[0], 0.0]) / np.hypot(path[0], path[1])
         self._semi_axes = rng.uniform([0.03, 0.03, 0.04], [0.05, 0.05, 0.08], size=(len(self._names), 3))
         self._rotations = np.stack([_yaw_matrix(y) for y in rng.uniform(-np.pi, np.pi, len(self._names))])
+        self._quats = matrix_to_quat(self._rotations)  # obstacles slide but never turn
         clearance = self.ee_semi_axes.max() + 0.08  # beside the path: the swept end-effector misses it
         for i in range(len(self._names)):
             for _ in range(100):
@@ -470,7 +474,7 @@ class ToyEllipsoidEnv(gym.Env):
 
     def object_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         return {
-            name: (self._centers[i].copy(), matrix_to_quat(self._rotations[i]))
+            name: (self._centers[i].copy(), self._quats[i].copy())
             for i, name in enumerate(self._names)
         }
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 from gymnasium import spaces
 
 from aegis_gym.envs.scene import SceneInterface
@@ -37,7 +36,3 @@ def require_info(info: dict[str, Any], key: str, consumer: str, producer: str) -
         )
     return info[key]
 
-
-def as_float_array(value: Any, shape: tuple[int, ...]) -> np.ndarray:
-    """A fresh float64 array of ``shape`` (never a view of the producer's data)."""
-    return np.array(value, dtype=np.float64).reshape(shape)

@@ -20,8 +20,9 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     them), the end-effector pose is ``env.unwrapped.scene.ee_pose()`` and the end-effector
     ellipsoid is the fit layer's (its ``ee_semi_axes`` of the episode and the offset implied by
     ``ee_center``), so both layers always agree on it. With no obstacle known the action passes
-    through unchanged (``active = False``). Infeasible or failed solves are the filter's
-    documented fallback, flagged by ``feasible = False``; they never raise.
+    through unchanged (``active = False``). The QP has no action bounds: its action is clipped to
+    the action space before it is sent (``safe_action`` is what was sent). Infeasible or failed
+    solves are the filter's documented fallback, flagged by ``feasible = False``; they never raise.
 
     Writes ``info["cbf"]`` on reset and every step: ``h`` (per obstacle), ``h_min``,
     ``intervened``, ``feasible``, ``nominal_action``, ``safe_action``, ``correction_norm``,
@@ -45,6 +46,9 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             action is applied (the baseline run that records h).
 
     Raises:
+        TypeError: the action space is not a (7,) Box, the env has no scene interface, or
+            ``enforce`` is not a bool.
+        ValueError: a bad ``mode``, ``alpha``, ``k``, ``gain`` or ``dt`` (checked by the filter).
         RuntimeError: on reset/step when the inner env's info has no ``"ellipsoids"``.
 
     Example:
@@ -53,6 +57,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         >>> env = gym.make("aegis_gym/ToyEllipsoid-v0")
         >>> env = CBFActionWrapper(EllipsoidFitWrapper(ObstacleGroundingWrapper(env)), mode="translational")
         >>> obs, info = env.reset(seed=0)
+        >>> obs, reward, terminated, truncated, info = env.step(env.unwrapped.nominal_action())
         >>> info["cbf"]["active"], bool(info["cbf"]["h_min"] > 0.0)
         (True, True)
     """
