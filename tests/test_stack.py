@@ -87,6 +87,24 @@ def test_driving_through_the_obstacle_is_safe_with_the_filter_and_collides_witho
     assert sum(info["cost"] for info in plain) == plain[-1]["collision"]["contact_count"] > 0
 
 
+def test_every_layer_keeps_the_spaces():
+    env = make_safe_env(aegis_gym.TOY_ID, cameras=("agentview",))
+    base = env.unwrapped
+    layer = env
+    while isinstance(layer, gym.Wrapper):
+        assert layer.observation_space == base.observation_space, type(layer).__name__
+        assert layer.action_space == base.action_space, type(layer).__name__
+        layer = layer.env
+
+
+def test_the_fit_layer_without_grounding_raises_the_documented_error():
+    message = r"EllipsoidFitWrapper needs info\['grounding'\].*put ObstacleGroundingWrapper inside EllipsoidFitWrapper"
+    with pytest.raises(RuntimeError, match=message):
+        EllipsoidFitWrapper(ToyEllipsoidEnv()).reset(seed=0)
+    with pytest.raises(RuntimeError, match=message):  # grounding outside the fit: the wrong order
+        ObstacleGroundingWrapper(EllipsoidFitWrapper(ToyEllipsoidEnv())).reset(seed=0)
+
+
 def test_layers_can_be_left_out():
     env = make_safe_env(aegis_gym.TOY_ID, grounding=None, fit=None, cbf=None)
     assert wrapper_chain(env)[0] == "CollisionMonitorWrapper" and "CBFActionWrapper" not in wrapper_chain(env)
