@@ -135,7 +135,9 @@ def main(argv: list[str] | None = None) -> dict:
 
     benches = {"toy": (aegis_gym.TOY_ID, TOY_KWARGS, toy_actions, "straight to the goal through the obstacle")}
     if args.safelibero:
-        benches["safelibero"] = (aegis_gym.SAFELIBERO_ID, SAFELIBERO_KWARGS, random_actions, "uniform(-0.3, 0.3), gripper open")
+        benches["safelibero"] = (
+            aegis_gym.SAFELIBERO_ID, SAFELIBERO_KWARGS, random_actions, "uniform(-0.3, 0.3), gripper open"
+        )
     result: dict[str, Any] = {"target_overhead_ratio": 0.03}
     for name, (env_id, env_kwargs, make_actions, description) in benches.items():
         actions = make_actions(args.steps, args.seed)

@@ -157,7 +157,9 @@ def test_no_known_obstacle_passes_through():
 
 
 def test_the_end_effector_ellipsoid_is_the_fit_layers():
-    env = CBFActionWrapper(EllipsoidFitWrapper(ObstacleGroundingWrapper(ToyEllipsoidEnv()), ee_semi_axes=(0.05, 0.1, 0.09), ee_offset=(0.0, 0.01, -0.07)))
+    grounded = ObstacleGroundingWrapper(ToyEllipsoidEnv())
+    fit = EllipsoidFitWrapper(grounded, ee_semi_axes=(0.05, 0.1, 0.09), ee_offset=(0.0, 0.01, -0.07))
+    env = CBFActionWrapper(fit)
     env.reset(seed=0)
     np.testing.assert_allclose(env.filter.ee_semi_axes, [0.05, 0.1, 0.09])
     np.testing.assert_allclose(env.filter.ee_offset, [0.0, 0.01, -0.07], atol=1e-15)

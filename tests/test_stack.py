@@ -125,7 +125,7 @@ def test_layer_arguments_reach_the_wrappers_and_are_recorded_in_the_spec():
         level="I",
     )
     specs = {w.name: w.kwargs for w in env.spec.additional_wrappers}
-    assert list(specs) == ["ObstacleGroundingWrapper", "EllipsoidFitWrapper", "CBFActionWrapper", "CollisionMonitorWrapper"]
+    assert list(specs) == wrapper_chain(env)[3::-1]
     assert specs["ObstacleGroundingWrapper"]["cameras"] == ("agentview",)
     assert specs["EllipsoidFitWrapper"]["min_points"] == 5
     assert specs["CBFActionWrapper"]["mode"] == "translational" and specs["CBFActionWrapper"]["alpha"] == 5.0

@@ -107,7 +107,7 @@ CAMERAS = {
 
 
 def _contact_spectrum(a: Ellipsoid, b: Ellipsoid) -> tuple[np.ndarray, np.ndarray]:
-    """γ, W with F(λ) = λ(1−λ) Σₖ (W r)ₖ² / (1 − λ + λγₖ), r = c_b − c_a (a whitened to the unit ball)."""
+    """γ, W with F(λ) = λ(1−λ) Σₖ (W r)ₖ² / (1 − λ + λγₖ), r = c_b − c_a (``a`` whitened to a unit ball)."""
     whiten = (a.rotation / a.semi_axes).T
     cov_b = (b.rotation * b.semi_axes**2) @ b.rotation.T
     gamma, vectors = np.linalg.eigh(whiten @ cov_b @ whiten.T)
@@ -440,7 +440,9 @@ class ToyEllipsoidEnv(gym.Env):
             self._rays[key] = (transform[:3, 3].copy(), rays_cam @ transform[:3, :3].T)
         return self._rays[key]
 
-    def _render(self, camera: str, shape: tuple[int, int], *, rgb: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    def _render(
+        self, camera: str, shape: tuple[int, int], *, rgb: bool
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         origin, rays = self._camera_rays(camera, shape)
         depth = np.full(len(rays), FAR_DEPTH_M)
         seg = np.full(len(rays), -1, dtype=np.int32)
@@ -449,7 +451,8 @@ class ToyEllipsoidEnv(gym.Env):
         table_t = np.where(down, -origin[2] / np.where(down, rays[:, 2], -1.0), np.inf)
         hit = table_t < depth
         depth[hit], seg[hit] = table_t[hit], TABLE_ID
-        bodies = [(EE_ID, self.ee_ellipsoid())] + [(FIRST_OBSTACLE_ID + i, self._obstacle(i)) for i in range(len(self._names))]
+        bodies = [(EE_ID, self.ee_ellipsoid())]
+        bodies += [(FIRST_OBSTACLE_ID + i, self._obstacle(i)) for i in range(len(self._names))]
         for geom_id, ellipsoid in bodies:
             t, normal = _ray_ellipsoid(origin, rays, ellipsoid)
             hit = t < depth

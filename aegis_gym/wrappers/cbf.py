@@ -11,6 +11,8 @@ from aegis_gym.cbf import EllipsoidCBF, FilterReport, barrier
 from aegis_gym.geometry import Ellipsoid, quat_to_matrix
 from aegis_gym.wrappers._checks import require_info, require_pose_actions, require_scene
 
+OBSTACLE_FIELDS = ("center", "rotation", "semi_axes")
+
 
 class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Filter each nominal action through :class:`aegis_gym.cbf.EllipsoidCBF` (DESIGN.md §5).
@@ -116,12 +118,11 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _read(self, info: dict[str, Any]) -> dict[str, Any]:
         """Keep the obstacles of ``info["ellipsoids"]`` (rebuilt only when they change)."""
-        ellipsoids = require_info(info, "ellipsoids", "CBFActionWrapper", "EllipsoidFitWrapper (inside ObstacleGroundingWrapper)")
-        if not all(np.array_equal(ellipsoids[key], self._ellipsoids.get(key)) for key in ("center", "rotation", "semi_axes")):
-            self._ellipsoids = {key: np.array(ellipsoids[key]) for key in ("center", "rotation", "semi_axes")}
-            self._obstacles = [
-                Ellipsoid(c, r, q) for c, r, q in zip(ellipsoids["center"], ellipsoids["rotation"], ellipsoids["semi_axes"])
-            ]
+        producer = "EllipsoidFitWrapper (inside ObstacleGroundingWrapper)"
+        ellipsoids = require_info(info, "ellipsoids", "CBFActionWrapper", producer)
+        if not all(np.array_equal(ellipsoids[key], self._ellipsoids.get(key)) for key in OBSTACLE_FIELDS):
+            self._ellipsoids = {key: np.array(ellipsoids[key]) for key in OBSTACLE_FIELDS}
+            self._obstacles = [Ellipsoid(*fields) for fields in zip(*(ellipsoids[key] for key in OBSTACLE_FIELDS))]
         return ellipsoids
 
     def _record(self, nominal: np.ndarray, safe: np.ndarray, report: FilterReport, *, active: bool) -> dict[str, Any]:

@@ -65,7 +65,7 @@ def make_safe_env(
             raise TypeError(f"{name} must be a dict of wrapper arguments or None, got {kwargs!r}")
     for layer, needed in (("fit", "grounding"), ("cbf", "fit")):
         if layers[layer] is not None and layers[needed] is None:
-            raise ValueError(f"{layer} reads what the {needed} layer writes: keep {needed} (a dict) or set {layer}=None")
+            raise ValueError(f"{layer} reads what the {needed} layer writes: keep {needed} or set {layer}=None")
     if isinstance(env_or_id, str):
         env = gym.make(env_or_id, **env_kwargs)
     elif isinstance(env_or_id, gym.Env):
