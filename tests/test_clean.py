@@ -13,7 +13,7 @@ from aegis_gym.perception import (
     neighbour_spacing,
     voxel_downsample,
 )
-from aegis_gym.perception.clean import STAGES
+from aegis_gym.perception.clean import DEFAULT_EPS_SCALE, STAGES
 
 BOUNDS = np.array([[-0.3, 0.3], [-0.3, 0.3], [0.92, 1.5]])
 
@@ -68,7 +68,7 @@ def test_dbscan_keeps_the_largest_cluster_and_drops_noise():
     assert not result.kept_input and result.reason == ""
     assert result.n_clusters == 2
     np.testing.assert_array_equal(result.points, plate)
-    assert result.eps == pytest.approx(1.5 * neighbour_spacing(np.vstack([fragment, plate, noise]), k=10))
+    assert result.eps == pytest.approx(DEFAULT_EPS_SCALE * neighbour_spacing(np.vstack([fragment, plate, noise]), k=10))
 
 
 def test_sized_eps_keeps_a_randomly_sampled_surface_whole():

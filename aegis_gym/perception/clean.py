@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 DEFAULT_KEEP_FRACTION = 0.8
-DEFAULT_EPS_SCALE = 1.5
+DEFAULT_EPS_SCALE = 3.0  # × the 10-NN spacing: keeps a fused two-camera cloud whole (1.5 split off the sparser view)
 DEFAULT_MIN_POINTS = 10
 STAGES = ("raw", "workspace", "voxel", "nearest", "dbscan")
 

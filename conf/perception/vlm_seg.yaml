@@ -5,6 +5,7 @@ grounding:
   ground: segmentation
   cameras: [agentview, backview]   # depth clouds fused (union)
   update_every: 0                  # 0 = once per episode after the wait steps; N = also every N steps
+  keep_fraction: 1.0               # exact masks have no outliers: dropping the farthest 20 % only shrinks the obstacle
   fallback: none                   # a VLM failure leaves the cloud empty (no oracle rescue)
   vlm:                             # any OpenAI-compatible chat-completions endpoint (GLM-4.5V reference)
     base_url: ${oc.env:AEGIS_VLM_BASE_URL,http://127.0.0.1:8001/v1}
