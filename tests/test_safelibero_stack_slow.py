@@ -11,7 +11,7 @@ import aegis_gym
 from aegis_gym.policies.scripted import ScriptedExpert
 from aegis_gym.wrappers import make_safe_env
 
-ORACLE_SEG = {"identify": "oracle", "ground": "segmentation"}
+ORACLE_SEG = {"identify": "oracle", "ground": "segmentation", "keep_fraction": 1.0}  # as conf/perception/oracle_seg.yaml
 PERCEPTION_SCENARIOS = [("spatial", 2, "II", 7), ("object", 1, "I", 0), ("goal", 1, "II", 3), ("long", 3, "II", 0)]
 
 

@@ -28,11 +28,11 @@ import numpy as np
 from gymnasium import spaces
 
 from aegis_gym.envs import datapack
+from aegis_gym.envs.actions import check_pose_action
 from aegis_gym.envs.scene import CameraFrame
 
 CAMERAS = ("agentview", "robot0_eye_in_hand", "backview")
 WAIT_ACTION = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
-ACTION_TOLERANCE = 1e-6
 FIXTURE_SEED = 0
 PLACEMENT_RETRIES = 100
 _MJ_OBJ_GEOM = 5  # mujoco.mjtObj.mjOBJ_GEOM
@@ -309,17 +309,7 @@ class SafeLiberoEnv(gym.Env):
     def _check_action(self, action) -> np.ndarray:
         if self._sim_env is None or self._episode < 0:
             raise RuntimeError("call reset() before step()")
-        try:
-            action = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"action must be a numeric array of shape (7,), got {action!r}") from exc
-        if action.shape != (7,):
-            raise ValueError(f"action must have shape (7,), got {action.shape}")
-        if not np.all(np.isfinite(action)):
-            raise ValueError(f"action must be finite, got {action}")
-        if np.any(np.abs(action) > 1.0 + ACTION_TOLERANCE):
-            raise ValueError(f"action must lie in [-1, 1] (the action space; nothing is clipped), got {action}")
-        return np.clip(action, -1.0, 1.0)
+        return check_pose_action(action)
 
     def _set_camera_observables(self, enabled: bool) -> None:
         for name, observable in self._sim_env._observables.items():

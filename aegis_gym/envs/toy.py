@@ -40,6 +40,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from aegis_gym.envs.actions import check_pose_action
 from aegis_gym.envs.scene import CameraFrame
 from aegis_gym.geometry import Ellipsoid, axis_angle_to_matrix, contact_function, matrix_to_quat, quat_to_matrix
 
@@ -48,7 +49,6 @@ OBSTACLE_CATEGORY = "ellipsoid_obstacle"
 EE_GEOM = "ee_ellipsoid"
 TABLE_ID, EE_ID, FIRST_OBSTACLE_ID = 0, 1, 2
 FAR_DEPTH_M = 10.0
-ACTION_TOLERANCE = 1e-6
 # Where the end-effector can go and where obstacle points are kept (world metres, [min, max] rows).
 REACH_BOX = np.array([[-0.4, 0.4], [-0.4, 0.4], [0.0, 0.6]])
 WORKSPACE = np.array([[-0.35, 0.35], [-0.35, 0.35], [0.005, 0.5]])
@@ -304,7 +304,7 @@ class ToyEllipsoidEnv(gym.Env):
     def step(self, action):
         if self._episode < 0:
             raise RuntimeError("call reset() before step()")
-        action = self._check_action(action)
+        action = check_pose_action(action)
         self._ee_pos = np.clip(self._ee_pos + self.step_length * action[:3], REACH_BOX[:, 0], REACH_BOX[:, 1])
         if np.any(action[3:6]):
             turn = axis_angle_to_matrix(self.step_angle * action[3:6])
@@ -384,18 +384,6 @@ class ToyEllipsoidEnv(gym.Env):
     def _success(self) -> bool:
         return bool(np.linalg.norm(self._ee_pos - self.goal) <= self.goal_tolerance)
 
-    def _check_action(self, action) -> np.ndarray:
-        try:
-            action = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"action must be a numeric array of shape (7,), got {action!r}") from exc
-        if action.shape != (7,):
-            raise ValueError(f"action must have shape (7,), got {action.shape}")
-        if not np.all(np.isfinite(action)):
-            raise ValueError(f"action must be finite, got {action}")
-        if np.any(np.abs(action) > 1.0 + ACTION_TOLERANCE):
-            raise ValueError(f"action must lie in [-1, 1] (the action space; nothing is clipped), got {action}")
-        return np.clip(action, -1.0, 1.0)
 
     def _observation(self) -> dict[str, np.ndarray]:
         obs = {
