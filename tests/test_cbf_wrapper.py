@@ -37,11 +37,12 @@ class EchoToy(ToyEllipsoidEnv):
 
 
 class TrueEllipsoids(gym.Wrapper):
-    """A privileged ``info["ellipsoids"]`` producer: the toy's real active obstacle (or none)."""
+    """A privileged ``info["ellipsoids"]`` producer: the toy's real active obstacle (or none) in ``slots`` rows."""
 
-    def __init__(self, env: gym.Env, with_obstacle: bool = True) -> None:
+    def __init__(self, env: gym.Env, with_obstacle: bool = True, slots: int = 1) -> None:
         super().__init__(env)
         self.with_obstacle = with_obstacle
+        self.slots = slots
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
@@ -55,11 +56,14 @@ class TrueEllipsoids(gym.Wrapper):
         toy = self.env.unwrapped
         obstacles = [toy._obstacle(0)] if self.with_obstacle else []
         ee = toy.ee_ellipsoid()
+        shapes = {"center": (3,), "rotation": (3, 3), "semi_axes": (3,)}
+        rows = {key: np.full((self.slots, *shape), np.nan) for key, shape in shapes.items()}
+        for row, obstacle in enumerate(obstacles):
+            for key, array in rows.items():
+                array[row] = getattr(obstacle, key)
         info["ellipsoids"] = {
             "count": len(obstacles),
-            "center": np.array([o.center for o in obstacles]).reshape(-1, 3),
-            "rotation": np.array([o.rotation for o in obstacles]).reshape(-1, 3, 3),
-            "semi_axes": np.array([o.semi_axes for o in obstacles]).reshape(-1, 3),
+            **rows,
             "ee_center": ee.center.copy(),
             "ee_rotation": ee.rotation.copy(),
             "ee_semi_axes": ee.semi_axes.copy(),
@@ -71,7 +75,10 @@ class TrueEllipsoids(gym.Wrapper):
 def check_types(info: dict) -> None:
     assert {key: type(value) for key, value in info["cbf"].items()} == CBF_TYPES
     assert info["cbf"]["nominal_action"].shape == info["cbf"]["safe_action"].shape == (7,)
-    assert info["cbf"]["h"].dtype == np.float64 and info["cbf"]["h"].shape == (info["ellipsoids"]["count"],)
+    count = info["ellipsoids"]["count"]
+    assert info["cbf"]["h"].dtype == np.float64 and info["cbf"]["h"].shape == (len(info["ellipsoids"]["center"]),)
+    assert np.all(np.isfinite(info["cbf"]["h"][:count])) and np.all(info["cbf"]["h"][count:] == np.inf)
+    assert info["cbf"]["h_min"] == info["cbf"]["h"].min()
 
 
 @pytest.mark.parametrize("mode", ["full", "translational"])
@@ -139,12 +146,28 @@ def test_enforce_false_measures_but_applies_the_nominal_action():
     assert min(info["cbf"]["h"]) < 0.0  # nothing stopped it
 
 
-def test_no_known_obstacle_passes_through():
-    env = CBFActionWrapper(TrueEllipsoids(EchoToy(level="II"), with_obstacle=False))
+def test_unused_slots_are_no_constraint():
+    env = CBFActionWrapper(TrueEllipsoids(EchoToy(level="II"), slots=3))
+    single = CBFActionWrapper(TrueEllipsoids(EchoToy(level="II")))
+    _, info = env.reset(seed=1)
+    _, one = single.reset(seed=1)
+    for _ in range(40):
+        check_types(info)
+        assert info["cbf"]["h"].shape == (3,) and info["cbf"]["h"][0] == one["cbf"]["h"][0]
+        nominal = env.unwrapped.nominal_action()
+        _, _, _, _, info = env.step(nominal)
+        _, _, _, _, one = single.step(nominal)
+        np.testing.assert_array_equal(info["cbf"]["safe_action"], one["cbf"]["safe_action"])
+    assert info["cbf"]["intervention_count"] == one["cbf"]["intervention_count"] > 0
+
+
+@pytest.mark.parametrize("slots", [1, 2])
+def test_no_known_obstacle_passes_through(slots):
+    env = CBFActionWrapper(TrueEllipsoids(EchoToy(level="II"), with_obstacle=False, slots=slots))
     toy = env.unwrapped
     _, info = env.reset(seed=0)
     check_types(info)
-    assert info["cbf"]["h_min"] == np.inf
+    assert info["cbf"]["h_min"] == np.inf and info["cbf"]["h"].tolist() == [np.inf] * slots
     for _ in range(30):
         nominal = toy.nominal_action()
         _, _, _, _, info = env.step(nominal)

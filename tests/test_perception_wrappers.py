@@ -21,7 +21,6 @@ GROUNDING_TYPES = {
     "obstacle_name": str,
     "identify": str,
     "ground": str,
-    "points": np.ndarray,
     "n_points": int,
     "stage_counts": dict,
     "time_ms": float,
@@ -43,20 +42,24 @@ class StubVLM(VLMClient):
         return self.answers.pop(0)
 
 
-def check_grounding(grounding: dict) -> None:
+def check_grounding(env: gym.Env, grounding: dict) -> None:
     assert set(grounding) == set(GROUNDING_TYPES)
     for key, kind in GROUNDING_TYPES.items():
         assert type(grounding[key]) is kind, key
-    assert grounding["points"].dtype == np.float64 and grounding["points"].shape == (grounding["n_points"], 3)
+    points = env.get_wrapper_attr("points")
+    assert points.dtype == np.float64 and points.shape == (grounding["n_points"], 3) and not points.flags.writeable
     assert list(grounding["stage_counts"]) == ["raw", "workspace", "voxel", "nearest", "dbscan"]
     assert grounding["status"] in ("ok", "empty", "fallback")
 
 
-def check_ellipsoids(ellipsoids: dict) -> None:
+def check_ellipsoids(ellipsoids: dict, slots: int = 1) -> None:
     k = ellipsoids["count"]
-    assert type(k) is int and type(ellipsoids["fit_ms"]) is float
-    for key, shape in {"center": (k, 3), "rotation": (k, 3, 3), "semi_axes": (k, 3), **ELLIPSOID_SHAPES}.items():
+    assert type(k) is int and 0 <= k <= slots and type(ellipsoids["fit_ms"]) is float
+    obstacle_shapes = {"center": (slots, 3), "rotation": (slots, 3, 3), "semi_axes": (slots, 3)}
+    for key, shape in {**obstacle_shapes, **ELLIPSOID_SHAPES}.items():
         assert ellipsoids[key].dtype == np.float64 and ellipsoids[key].shape == shape, key
+    for key in obstacle_shapes:
+        assert np.all(np.isfinite(ellipsoids[key][:k])) and np.all(np.isnan(ellipsoids[key][k:])), key
 
 
 def test_oracle_segmentation_grounds_the_mug_on_every_step():
@@ -65,23 +68,37 @@ def test_oracle_segmentation_grounds_the_mug_on_every_step():
     assert env.observation_space is base.observation_space and env.action_space is base.action_space
     _, info = env.reset(seed=0)
     grounding = info["grounding"]
-    check_grounding(grounding)
+    check_grounding(env, grounding)
     assert (grounding["status"], grounding["reason"], grounding["obstacle_name"]) == ("ok", "", MUG)
     assert (grounding["identify"], grounding["ground"], grounding["updated_at_step"]) == ("oracle", "segmentation", 0)
     counts = grounding["stage_counts"]
     assert counts["raw"] > 500 and counts["workspace"] == counts["voxel"] == counts["raw"]
     assert counts["nearest"] == int(np.ceil(0.8 * counts["raw"])) and counts["dbscan"] == grounding["n_points"]
-    np.testing.assert_allclose(np.linalg.norm(grounding["points"] - MUG_CENTER, axis=1), MUG_RADIUS, atol=1e-9)
+    points = env.points
+    np.testing.assert_allclose(np.linalg.norm(points - MUG_CENTER, axis=1), MUG_RADIUS, atol=1e-9)
     assert grounding["time_ms"] > 0.0
     rendered = base.scene.frames_rendered
     for step in range(1, 4):
         _, _, _, _, info = env.step(ACTION)
-        check_grounding(info["grounding"])
+        check_grounding(env, info["grounding"])
         np.testing.assert_array_equal(info["received_action"], ACTION)  # actions pass through
         assert info["grounding"]["updated_at_step"] == 0
-        np.testing.assert_array_equal(info["grounding"]["points"], grounding["points"])
+        assert env.points is points  # the same cloud until the next grounding
     assert base.scene.frames_rendered == rendered  # no re-rendering without update_every
-    assert not info["grounding"]["points"].flags.writeable
+    assert "points" not in info["grounding"]  # (n, 3) varies per scene: vector envs could not batch it
+
+
+def test_points_are_replaced_when_regrounding_and_reachable_through_the_stack():
+    env = EllipsoidFitWrapper(ObstacleGroundingWrapper(FakeSceneEnv(), update_every=2, cameras=("agentview",)))
+    assert env.get_wrapper_attr("points").shape == (0, 3)  # before the first reset
+    env.reset()
+    first = env.get_wrapper_attr("points")
+    env.step(ACTION)
+    assert env.get_wrapper_attr("points") is first
+    env.step(ACTION)
+    second = env.get_wrapper_attr("points")
+    assert second is not first and not second.flags.writeable
+    np.testing.assert_array_equal(second, first)  # the fake scene is static: the same cloud again
 
 
 def test_update_every_regrounds_on_schedule():
@@ -104,7 +121,7 @@ def test_ellipsoid_fit_encloses_the_points_and_attaches_the_ee():
     ellipsoids = info["ellipsoids"]
     check_ellipsoids(ellipsoids)
     assert ellipsoids["count"] == 1
-    points = info["grounding"]["points"]
+    points = env.get_wrapper_attr("points")
     local = ((points - ellipsoids["center"][0]) @ ellipsoids["rotation"][0]) / ellipsoids["semi_axes"][0]
     assert np.max(np.sum(local**2, axis=1)) <= 1.0 + 1e-9  # the MVEE contains every grounded point
     assert np.linalg.norm(ellipsoids["center"][0] - MUG_CENTER) < 0.02  # visible caps only: biased upward
@@ -116,6 +133,22 @@ def test_ellipsoid_fit_encloses_the_points_and_attaches_the_ee():
     check_ellipsoids(info["ellipsoids"])
     np.testing.assert_allclose(info["ellipsoids"]["ee_center"], [-0.195, -0.005, 0.38], atol=1e-12)
     np.testing.assert_array_equal(info["ellipsoids"]["center"], ellipsoids["center"])
+    assert info["ellipsoids"]["center"] is not ellipsoids["center"]  # fresh arrays every step
+
+
+def test_max_obstacles_fixes_the_slots_and_fills_the_unused_ones_with_nan():
+    single = EllipsoidFitWrapper(ObstacleGroundingWrapper(FakeSceneEnv()))
+    env = EllipsoidFitWrapper(ObstacleGroundingWrapper(FakeSceneEnv()), max_obstacles=3)
+    _, info = env.reset()
+    ellipsoids = info["ellipsoids"]
+    check_ellipsoids(ellipsoids, slots=3)
+    assert ellipsoids["count"] == 1
+    _, one = single.reset()
+    for key in ("center", "rotation", "semi_axes"):
+        np.testing.assert_array_equal(ellipsoids[key][:1], one["ellipsoids"][key])
+    _, _, _, _, info = env.step(ACTION)
+    check_ellipsoids(info["ellipsoids"], slots=3)
+    assert env._saved_kwargs["max_obstacles"] == 3
 
 
 def test_fit_runs_only_when_grounding_updates(monkeypatch):
@@ -152,6 +185,22 @@ def test_fit_wrapper_without_grounding_says_what_to_add():
         env.reset()
 
 
+class GroundingInfoOnly(gym.Wrapper):
+    """Writes an ``info["grounding"]`` but has no ``points``: not a grounding layer."""
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        info["grounding"] = {"updated_at_step": 0}
+        return obs, info
+
+
+def test_fit_wrapper_over_a_producer_without_points_says_what_to_add():
+    env = EllipsoidFitWrapper(GroundingInfoOnly(FakeSceneEnv()))
+    message = r"reads the cleaned cloud with env.get_wrapper_attr\('points'\), which no wrapper inside it has"
+    with pytest.raises(RuntimeError, match=message):
+        env.reset()
+
+
 def test_vlm_identification_through_a_real_http_round_trip():
     with FakeChatServer([(200, chat_reply("<|begin_of_box|>red mug<|end_of_box|>"), 0.0)]) as server:
         vlm = {"base_url": server.base_url, "model": "glm-4.5v", "max_retries": 0, "api_key_env": ""}
@@ -176,7 +225,7 @@ def test_vlm_down_falls_back_to_the_oracle_and_says_why():
     env = ObstacleGroundingWrapper(FakeSceneEnv(), identify="vlm", vlm=vlm, preferred_names=[])
     _, info = env.reset()
     grounding = info["grounding"]
-    check_grounding(grounding)
+    check_grounding(env, grounding)
     assert (grounding["status"], grounding["obstacle_name"]) == ("fallback", MUG)
     assert grounding["reason"] == (
         "vlm: cannot reach http://127.0.0.1:9/v1/chat/completions: ConnectionError; fell back to the oracle obstacle"
@@ -189,14 +238,14 @@ def test_vlm_down_with_no_fallback_gives_an_empty_cloud_and_no_ellipsoid():
     env = EllipsoidFitWrapper(ObstacleGroundingWrapper(FakeSceneEnv(), identify="vlm", vlm=vlm, preferred_names=[], fallback="none"))
     _, info = env.reset()
     grounding = info["grounding"]
-    check_grounding(grounding)
+    check_grounding(env, grounding)
     assert (grounding["status"], grounding["n_points"], grounding["obstacle_name"]) == ("empty", 0, "")
     assert grounding["reason"] == "vlm: timeout after 30 s; no obstacle (fallback='none')"
     assert grounding["stage_counts"] == dict.fromkeys(["raw", "workspace", "voxel", "nearest", "dbscan"], 0)
     check_ellipsoids(info["ellipsoids"])
     assert info["ellipsoids"]["count"] == 0
     _, _, _, _, info = env.step(ACTION)
-    check_grounding(info["grounding"])
+    check_grounding(env, info["grounding"])
     check_ellipsoids(info["ellipsoids"])
 
 
@@ -270,6 +319,8 @@ def test_constructor_errors():
         EllipsoidFitWrapper(env, ee_offset=(0.0, 0.0))
     with pytest.raises(ValueError, match="min_points must be an int >= 1, got 0"):
         EllipsoidFitWrapper(env, min_points=0)
+    with pytest.raises(ValueError, match="max_obstacles must be an int >= 1, got 0"):
+        EllipsoidFitWrapper(env, max_obstacles=0)
 
 
 def test_constructor_arguments_are_recorded():

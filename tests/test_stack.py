@@ -11,6 +11,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.utils.passive_env_checker import data_shares_objects
 
 import aegis_gym
 from aegis_gym.envs.toy import ToyEllipsoidEnv
@@ -170,38 +171,55 @@ def test_infos_pickle():
     assert value_types(restored) == value_types(info) and restored["cbf"]["h_min"] == info["cbf"]["h_min"]
 
 
-def run_async(seeds: list[int], steps: int = 30) -> dict:
-    """Two spawned workers (fork after OpenMP, which open3d starts, can deadlock); the last infos."""
-    make = functools.partial(make_safe_env, aegis_gym.TOY_ID, level="II")
-    envs = gym.vector.AsyncVectorEnv([make, make], context="spawn")
+def test_consecutive_infos_share_no_array():
+    # gymnasium's data-reuse check: a kept info must not change under the caller on the next step
+    infos = rollout(make_safe_env(aegis_gym.TOY_ID, level="II"), seed=0, steps=5)
+    for previous, info in zip(infos, infos[1:]):
+        assert not data_shares_objects(previous, info)
+
+
+def run_async(seeds: list[int], scenarios: list[dict], steps: int = 30) -> tuple[list[dict], tuple]:
+    """Spawned workers (fork after OpenMP, which open3d starts, can deadlock); the infos and each worker's cloud."""
+    makes = [functools.partial(make_safe_env, aegis_gym.TOY_ID, **scenario) for scenario in scenarios]
+    envs = gym.vector.AsyncVectorEnv(makes, context="spawn")
+    n = len(makes)
     try:
         _, infos = envs.reset(seed=seeds)
-        assert infos["cbf"]["h_min"].shape == (2,) and infos["collision"]["collided"].dtype == bool
-        assert list(infos["suite"]) == ["toy", "toy"]
-        forward = np.tile(np.array([1.0, 0, 0, 0, 0, 0, -1.0], dtype=np.float32), (2, 1))
+        history = [infos]
+        assert infos["cbf"]["h_min"].shape == (n,) and infos["collision"]["collided"].dtype == bool
+        assert list(infos["suite"]) == ["toy"] * n
+        forward = np.tile(np.array([1.0, 0, 0, 0, 0, 0, -1.0], dtype=np.float32), (n, 1))
         for _ in range(steps):
             _, _, _, _, infos = envs.step(forward)
+            history.append(infos)
             assert np.all(infos["cbf"]["h_min"] >= 0.0) and np.all(np.abs(infos["cbf"]["safe_action"]) <= 1.0)
-        return infos
+        return history, envs.get_attr("points")
     finally:
         envs.close(terminate=True)
 
 
 def test_the_stack_runs_in_an_async_vector_env():
-    # the same scenario in both workers: see the xfail below for different ones
-    infos = run_async([3, 3])
+    history, _ = run_async([3, 3], [{"level": "II"}, {"level": "II"}])
+    infos = history[-1]
     assert np.all(infos["cbf"]["intervention_count"] > 0) and not np.any(infos["collision"]["collided"])
     assert infos["cbf"]["h"].shape == (2, 1)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=ValueError,
-    reason="info['grounding']['points'] is (n, 3) with n per scene; gymnasium's vector info batching needs "
-    "one shape per key (same for ellipsoids (k, 3) and cbf h (k,) when k differs)",
-)
 def test_the_stack_runs_in_an_async_vector_env_on_different_scenarios():
-    run_async([0, 1], steps=1)
+    scenarios = [{"task": 0, "level": "II"}, {"task": 1, "level": "I"}]
+    history, points = run_async([0, 1], scenarios, steps=5)
+    for infos in history:
+        ellipsoids = infos["ellipsoids"]
+        assert ellipsoids["center"].shape == ellipsoids["semi_axes"].shape == (2, 1, 3)
+        assert ellipsoids["rotation"].shape == (2, 1, 3, 3) and infos["cbf"]["h"].shape == (2, 1)
+        np.testing.assert_array_equal(infos["ellipsoids"]["count"], [1, 1])
+        np.testing.assert_array_equal(infos["cbf"]["h"][:, 0], infos["cbf"]["h_min"])
+        assert np.all(infos["grounding"]["n_points"] > 0)
+    first = history[0]["ellipsoids"]["center"]
+    assert not np.allclose(first[0], first[1])  # the workers really are on different scenes
+    assert list(history[-1]["task_name"]) == ["reach_the_goal", "reach_the_goal_among_objects"]
+    assert [cloud.shape for cloud in points] == [(n, 3) for n in history[-1]["grounding"]["n_points"]]
+    assert len(points[0]) != len(points[1])  # clouds of different sizes: what a vector info could not batch
 
 
 def test_the_benchmark_prints_one_json_object(capsys):

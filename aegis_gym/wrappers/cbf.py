@@ -17,16 +17,17 @@ OBSTACLE_FIELDS = ("center", "rotation", "semi_axes")
 class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Filter each nominal action through :class:`aegis_gym.cbf.EllipsoidCBF` (DESIGN.md §5).
 
-    The obstacles are the ellipsoids of the latest ``info["ellipsoids"]`` the inner env returned
-    (from reset or the previous step; an :class:`EllipsoidFitWrapper` inside this wrapper writes
-    them), the end-effector pose is ``env.unwrapped.scene.ee_pose()`` and the end-effector
+    The obstacles are the first ``count`` rows of the latest ``info["ellipsoids"]`` the inner env
+    returned (from reset or the previous step; an :class:`EllipsoidFitWrapper` inside this wrapper
+    writes them), the end-effector pose is ``env.unwrapped.scene.ee_pose()`` and the end-effector
     ellipsoid is the fit layer's (its ``ee_semi_axes`` of the episode and the offset implied by
     ``ee_center``), so both layers always agree on it. With no obstacle known the action passes
     through unchanged (``active = False``). The QP has no action bounds: its action is clipped to
     the action space before it is sent (``safe_action`` is what was sent). Infeasible or failed
     solves are the filter's documented fallback, flagged by ``feasible = False``; they never raise.
 
-    Writes ``info["cbf"]`` on reset and every step: ``h`` (per obstacle), ``h_min``,
+    Writes ``info["cbf"]`` on reset and every step: ``h`` (one value per obstacle slot of
+    ``info["ellipsoids"]``, ``+inf`` in the unused slots: no constraint), ``h_min`` (``+inf`` with no obstacle),
     ``intervened``, ``feasible``, ``nominal_action``, ``safe_action``, ``correction_norm``,
     ``solve_us``, ``active``, ``intervention_count`` (steps with an intervention this episode)
     and ``enforced``. On a step, ``h`` is the barrier *before* the step: the value the filter
@@ -60,8 +61,8 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         >>> env = CBFActionWrapper(EllipsoidFitWrapper(ObstacleGroundingWrapper(env)), mode="translational")
         >>> obs, info = env.reset(seed=0)
         >>> obs, reward, terminated, truncated, info = env.step(env.unwrapped.nominal_action())
-        >>> info["cbf"]["active"], bool(info["cbf"]["h_min"] > 0.0)
-        (True, True)
+        >>> info["cbf"]["active"], bool(info["cbf"]["h_min"] > 0.0), info["cbf"]["h"].shape
+        (True, True, (1,))
     """
 
     def __init__(
@@ -87,6 +88,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._high = np.asarray(self.action_space.high, dtype=np.float64)
         self._ellipsoids: dict[str, Any] = {}
         self._obstacles: list[Ellipsoid] = []
+        self._slots = 0
         self._intervention_count = 0
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -117,17 +119,22 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, reward, terminated, truncated, info
 
     def _read(self, info: dict[str, Any]) -> dict[str, Any]:
-        """Keep the obstacles of ``info["ellipsoids"]`` (rebuilt only when they change)."""
+        """Keep the valid obstacles (first ``count`` rows) of ``info["ellipsoids"]``, rebuilt only when they change."""
         producer = "EllipsoidFitWrapper (inside ObstacleGroundingWrapper)"
         ellipsoids = require_info(info, "ellipsoids", "CBFActionWrapper", producer)
-        if not all(np.array_equal(ellipsoids[key], self._ellipsoids.get(key)) for key in OBSTACLE_FIELDS):
-            self._ellipsoids = {key: np.array(ellipsoids[key]) for key in OBSTACLE_FIELDS}
-            self._obstacles = [Ellipsoid(*fields) for fields in zip(*(ellipsoids[key] for key in OBSTACLE_FIELDS))]
+        count = int(ellipsoids["count"])
+        rows = {key: np.asarray(ellipsoids[key], dtype=np.float64)[:count] for key in OBSTACLE_FIELDS}
+        if not all(np.array_equal(rows[key], self._ellipsoids.get(key)) for key in OBSTACLE_FIELDS):
+            self._ellipsoids = {key: rows[key].copy() for key in OBSTACLE_FIELDS}
+            self._obstacles = [Ellipsoid(*fields) for fields in zip(*(rows[key] for key in OBSTACLE_FIELDS))]
+        self._slots = len(ellipsoids["center"])
         return ellipsoids
 
     def _record(self, nominal: np.ndarray, safe: np.ndarray, report: FilterReport, *, active: bool) -> dict[str, Any]:
+        h = np.full(self._slots, np.inf)
+        h[: len(report.h)] = report.h
         return {
-            "h": np.array(report.h, dtype=np.float64).reshape(-1),
+            "h": h,
             "h_min": float(report.h_min),
             "intervened": bool(report.intervened),
             "feasible": bool(report.feasible),

@@ -1,9 +1,10 @@
 """Perception wrappers: which obstacle, where its points are, and the ellipsoids fitted to them.
 
 - :class:`ObstacleGroundingWrapper` (DESIGN.md §1 steps 1–3): identify the critical obstacle,
-  ground it in the cameras' depth images, fuse and clean the cloud → ``info["grounding"]``.
+  ground it in the cameras' depth images, fuse and clean the cloud → ``info["grounding"]`` (the
+  cloud itself is the wrapper's ``points``: its size varies per scene, which vector envs cannot batch).
 - :class:`EllipsoidFitWrapper` (step 4): MVEE of that cloud plus the end-effector ellipsoid at the
-  current pose → ``info["ellipsoids"]``.
+  current pose → ``info["ellipsoids"]`` (a fixed number of obstacle slots).
 
 Both only translate between the Gymnasium API and :mod:`aegis_gym.perception` /
 :mod:`aegis_gym.geometry`; spaces and actions pass through untouched. Field types are listed in
@@ -43,6 +44,11 @@ Identifier = Callable[[Any, Mapping[str, Any]], str]
 Grounder = Callable[[Any, CameraFrame, str], np.ndarray]
 
 
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
+
+
 def _method_name(method: str | Callable, valid: Sequence[str], argument: str) -> str:
     if callable(method):
         return getattr(method, "__name__", type(method).__name__)
@@ -56,7 +62,9 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     Runs once after ``reset`` (the base env's reset already ran the wait steps) and, with
     ``update_every = N > 0``, again after every N-th step (re-grounding the name identified at
-    reset; identification runs once per episode). Every step carries the latest result.
+    reset; identification runs once per episode). Every step carries the latest result; the
+    cleaned cloud is not in ``info`` (its (n, 3) shape varies per scene) but the read-only
+    :attr:`points`, reachable from outside the stack with ``env.get_wrapper_attr("points")``.
 
     Identification (``identify``):
 
@@ -106,6 +114,8 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         >>> obs, info = env.reset(seed=0)
         >>> info["grounding"]["status"], info["grounding"]["n_points"] > 50
         ('ok', True)
+        >>> env.get_wrapper_attr("points").shape == (info["grounding"]["n_points"], 3)
+        True
     """
 
     def __init__(
@@ -194,11 +204,17 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._steps = 0
         self._name = ""
         self._identify_notes: tuple[str, ...] = ()
-        self._grounding = self._result("empty", "not run yet", np.zeros((0, 3)), dict.fromkeys(STAGES, 0), 0.0)
+        self._points = _read_only(np.zeros((0, 3)))
+        self._grounding = self._result("empty", "not run yet", dict.fromkeys(STAGES, 0), 0.0)
 
     @property
     def scene(self) -> Any:
         return self.env.unwrapped.scene
+
+    @property
+    def points(self) -> np.ndarray:
+        """The latest cleaned obstacle cloud: (n, 3) float64, read-only, n = ``info["grounding"]["n_points"]``."""
+        return self._points
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
@@ -302,21 +318,17 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             notes.append(f"all {counts['raw']} points fell outside the workspace bounds")
         status = "empty" if len(cleaned.points) == 0 else ("fallback" if notes else "ok")
         elapsed = (time.perf_counter() - start) * 1e3
-        self._grounding = self._result(status, "; ".join(notes), cleaned.points, cleaned.stage_counts, elapsed)
+        self._points = _read_only(np.array(cleaned.points, dtype=np.float64).reshape(-1, 3))
+        self._grounding = self._result(status, "; ".join(notes), cleaned.stage_counts, elapsed)
 
-    def _result(
-        self, status: str, reason: str, points: np.ndarray, stage_counts: dict[str, int], time_ms: float
-    ) -> dict[str, Any]:
-        points = np.array(points, dtype=np.float64).reshape(-1, 3)
-        points.setflags(write=False)
+    def _result(self, status: str, reason: str, stage_counts: dict[str, int], time_ms: float) -> dict[str, Any]:
         return {
             "status": status,
             "reason": reason,
             "obstacle_name": self._name,
             "identify": self.identify_method,
             "ground": self.ground_method,
-            "points": points,
-            "n_points": int(len(points)),
+            "n_points": int(len(self._points)),
             "stage_counts": {k: int(v) for k, v in stage_counts.items()},
             "time_ms": float(time_ms),
             "updated_at_step": int(self._steps),
@@ -329,14 +341,20 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
 
 class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """Fit the obstacle ellipsoid to ``info["grounding"]`` and attach the end-effector ellipsoid.
+    """Fit the obstacle ellipsoid to the grounded cloud and attach the end-effector ellipsoid.
 
-    Writes ``info["ellipsoids"]`` on reset and every step: the MVEE of the grounded cloud
-    (``count = 1``; ``0`` when fewer than ``min_points`` points) and the end-effector ellipsoid at
-    the current ``scene.ee_pose()``: centre ``p + R·ee_offset``, rotation ``R``, semi-axes
-    ``ee_semi_axes`` — or ``tall_object_semi_axes`` when the instruction mentions one of
-    ``tall_object_keywords`` (the grasped object hangs below the gripper). The MVEE is refitted
-    only when the grounding's ``updated_at_step`` changes, so a step costs one pose read.
+    Writes ``info["ellipsoids"]`` on reset and every step: the MVEE of the cloud of the
+    :class:`ObstacleGroundingWrapper` inside (read with ``env.get_wrapper_attr("points")``) and the
+    end-effector ellipsoid at the current ``scene.ee_pose()``: centre ``p + R·ee_offset``, rotation
+    ``R``, semi-axes ``ee_semi_axes`` — or ``tall_object_semi_axes`` when the instruction mentions
+    one of ``tall_object_keywords`` (the grasped object hangs below the gripper). The MVEE is
+    refitted only when the grounding's ``updated_at_step`` changes, so a step costs one pose read.
+
+    The obstacle arrays have ``max_obstacles`` slots whatever the scene (``center``
+    (max_obstacles, 3), ``rotation`` (max_obstacles, 3, 3), ``semi_axes`` (max_obstacles, 3)), so
+    they batch in vector envs: the first ``count`` rows are the fitted ellipsoids, the other rows
+    are NaN. The grounding identifies one obstacle, so ``count`` is 1, or 0 when fewer than
+    ``min_points`` points were grounded. Every info carries fresh copies.
 
     Args:
         env: an env whose info carries ``"grounding"`` (wrap an :class:`ObstacleGroundingWrapper`).
@@ -346,13 +364,20 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         tall_object_keywords: instruction phrases that select ``tall_object_semi_axes``.
         min_points: fewest grounded points that get an ellipsoid.
         min_semi_axis: smallest obstacle semi-axis (flat or thin clouds), see ``fit_mvee``.
+        max_obstacles: number of obstacle slots in ``info["ellipsoids"]`` (int ≥ 1).
+
+    Raises:
+        RuntimeError: on reset/step when the inner env's info has no ``"grounding"`` or no inner
+            wrapper has ``points``.
 
     Example:
         >>> import gymnasium as gym, aegis_gym
-        >>> env = EllipsoidFitWrapper(ObstacleGroundingWrapper(gym.make("aegis_gym/ToyEllipsoid-v0")))
+        >>> env = EllipsoidFitWrapper(ObstacleGroundingWrapper(gym.make("aegis_gym/ToyEllipsoid-v0")), max_obstacles=2)
         >>> obs, info = env.reset(seed=0)
         >>> info["ellipsoids"]["count"], info["ellipsoids"]["ee_semi_axes"].tolist()
         (1, [0.06, 0.12, 0.11])
+        >>> info["ellipsoids"]["center"].shape, bool(np.isnan(info["ellipsoids"]["center"][1]).all())
+        ((2, 3), True)
     """
 
     def __init__(
@@ -364,6 +389,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         tall_object_keywords: Sequence[str] = TALL_OBJECT_KEYWORDS,
         min_points: int = 10,
         min_semi_axis: float = 0.005,
+        max_obstacles: int = 1,
     ) -> None:
         require_scene(env, "EllipsoidFitWrapper")
         semi_axes = {}
@@ -382,6 +408,8 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ValueError(f"min_points must be an int >= 1, got {min_points!r}")
         if not float(min_semi_axis) > 0.0:
             raise ValueError(f"min_semi_axis must be > 0, got {min_semi_axis!r}")
+        if isinstance(max_obstacles, bool) or int(max_obstacles) != max_obstacles or max_obstacles < 1:
+            raise ValueError(f"max_obstacles must be an int >= 1, got {max_obstacles!r}")
         gym.utils.RecordConstructorArgs.__init__(
             self,
             ee_semi_axes=ee_semi_axes,
@@ -390,6 +418,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             tall_object_keywords=keywords,
             min_points=min_points,
             min_semi_axis=min_semi_axis,
+            max_obstacles=max_obstacles,
         )
         gym.Wrapper.__init__(self, env)
         self.ee_semi_axes = semi_axes["ee_semi_axes"]
@@ -398,9 +427,10 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.tall_object_keywords = tuple(k.lower() for k in keywords)
         self.min_points = int(min_points)
         self.min_semi_axis = float(min_semi_axis)
+        self.max_obstacles = int(max_obstacles)
         self._episode_semi_axes = self.ee_semi_axes
         self._fitted_at: int | None = None
-        self._obstacles = self._stack([])
+        self._count, self._obstacles = self._slots([])
         self._fit_ms = 0.0
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -417,31 +447,41 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._write(info)
         return obs, reward, terminated, truncated, info
 
-    @staticmethod
-    def _stack(ellipsoids: list[Ellipsoid]) -> dict[str, np.ndarray]:
+    def _slots(self, ellipsoids: list[Ellipsoid]) -> tuple[int, dict[str, np.ndarray]]:
+        """The count and the (max_obstacles, ...) arrays: the ellipsoids first, NaN rows after."""
         arrays = {
-            "center": np.array([e.center for e in ellipsoids], dtype=np.float64).reshape(-1, 3),
-            "rotation": np.array([e.rotation for e in ellipsoids], dtype=np.float64).reshape(-1, 3, 3),
-            "semi_axes": np.array([e.semi_axes for e in ellipsoids], dtype=np.float64).reshape(-1, 3),
+            "center": np.full((self.max_obstacles, 3), np.nan),
+            "rotation": np.full((self.max_obstacles, 3, 3), np.nan),
+            "semi_axes": np.full((self.max_obstacles, 3), np.nan),
         }
-        for array in arrays.values():
-            array.setflags(write=False)
-        return arrays
+        for row, ellipsoid in enumerate(ellipsoids):
+            for key, array in arrays.items():
+                array[row] = getattr(ellipsoid, key)
+        return len(ellipsoids), arrays
+
+    def _cloud(self) -> np.ndarray:
+        try:
+            return np.asarray(self.env.get_wrapper_attr("points"), dtype=np.float64)
+        except AttributeError as error:
+            raise RuntimeError(
+                "EllipsoidFitWrapper reads the cleaned cloud with env.get_wrapper_attr('points'), which no wrapper "
+                "inside it has: put ObstacleGroundingWrapper inside EllipsoidFitWrapper"
+            ) from error
 
     def _write(self, info: dict[str, Any]) -> None:
         grounding = require_info(info, "grounding", "EllipsoidFitWrapper", "ObstacleGroundingWrapper")
         if grounding["updated_at_step"] != self._fitted_at:
             start = time.perf_counter()
-            points = np.asarray(grounding["points"], dtype=np.float64)
+            points = self._cloud()
             fitted = [fit_mvee(points, min_semi_axis=self.min_semi_axis)] if len(points) >= self.min_points else []
-            self._obstacles = self._stack(fitted)
+            self._count, self._obstacles = self._slots(fitted)
             self._fit_ms = (time.perf_counter() - start) * 1e3
             self._fitted_at = grounding["updated_at_step"]
         position, quat = self.env.unwrapped.scene.ee_pose()
         ee = Ellipsoid.attached(position, quat, self._episode_semi_axes, self.ee_offset)
         info["ellipsoids"] = {
-            "count": int(len(self._obstacles["center"])),
-            **self._obstacles,
+            "count": self._count,
+            **{key: array.copy() for key, array in self._obstacles.items()},
             "ee_center": ee.center.copy(),
             "ee_rotation": ee.rotation.copy(),
             "ee_semi_axes": ee.semi_axes.copy(),
