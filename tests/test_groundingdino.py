@@ -174,7 +174,7 @@ def test_wrapper_grounds_the_oracle_obstacle_by_its_phrase_on_both_cameras(tiny_
         mask = box_to_mask(detector.detect(frame.rgb, "red mug").box, frame.depth.shape)
         expected_raw += int((mask & np.isfinite(frame.depth)).sum())
     assert grounding["stage_counts"]["raw"] == expected_raw
-    assert grounding["points"].shape == (grounding["n_points"], 3)
+    assert env.points.shape == (grounding["n_points"], 3)
 
 
 def test_wrapper_loads_a_configured_local_detector(tiny_parts, tmp_path):
