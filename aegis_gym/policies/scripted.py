@@ -44,7 +44,7 @@ class Waypoint:
     position: np.ndarray
     gripper: float
     tolerance: float = 0.01
-    max_steps: int = 80
+    max_steps: int = 50
     hold_steps: int = 0  # extra steps at the target (gripper closing/opening)
     stall_ok: bool = False  # a stop short of the target counts as reached (placing on a surface)
 
