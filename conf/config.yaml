@@ -51,6 +51,9 @@ resume:
     - perception.grounding.detector.local_files_only
 
 hydra:
+  callbacks:
+    multirun_report:               # after -m: one merged table in <sweep dir>/report/
+      _target_: aegis_gym.pipeline.report.MultirunReport
   run:
     dir: runs/${experiment_name}/${policy.name}-${oc.select:filter.name,none}
   sweep:

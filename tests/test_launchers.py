@@ -45,6 +45,10 @@ def test_joblib_launcher_runs_jobs_in_parallel_processes(tmp_path):
     assert "Joblib.Parallel(n_jobs=2,backend=loky" in out.stdout + out.stderr
     assert job_dirs(tmp_path) == [dir_name("+filter=aegis"), dir_name("+filter=aegis_t")]
     assert sorted(r["filter"] for r in load_runs([tmp_path])[0]) == ["aegis", "aegis_t"]
+    # The multirun callback merged both jobs into one table.
+    table = (tmp_path / "report" / "table.md").read_text()
+    assert "| zero | aegis | oracle_seg |" in table and "| zero | aegis_t | oracle_seg |" in table
+    assert f"multirun report (2 episodes): {tmp_path / 'report' / 'table.md'}" in out.stdout
 
 
 def test_submitit_local_launcher_runs_a_two_job_multirun(tmp_path):
