@@ -28,15 +28,9 @@ import numpy as np
 
 import aegis_gym
 
-SAFELIBERO_KWARGS = {
-    "suite": "spatial",
-    "task": 0,
-    "level": "II",
-    "cameras": ("agentview", "backview"),
-    "camera_size": 128,
-    "depth": True,
-    "segmentation": True,
-}
+# No observation cameras: the cheapest bare step (state only), so the ratio is the strictest. The
+# grounding renders its own depth frames once per episode through the scene interface.
+SAFELIBERO_KWARGS = {"suite": "spatial", "task": 0, "level": "II", "cameras": ()}
 TOY_KWARGS = {"level": "II"}
 STACK_LAYERS = {"grounding": {"identify": "oracle", "ground": "segmentation"}, "fit": {}, "cbf": {}, "monitor": {}}
 
