@@ -5,6 +5,7 @@ grounding:
   ground: groundingdino
   cameras: [agentview, backview]   # depth clouds fused (union)
   update_every: 0                  # 0 = once per episode after the wait steps; N = also every N steps
+  voxel_size: 0.005                # 5 mm voxels halve the cloud: grounding+fit 48 -> 25 ms, same accuracy
   fallback: none
   vlm:                             # any OpenAI-compatible chat-completions endpoint (GLM-4.5V reference)
     base_url: ${oc.env:AEGIS_VLM_BASE_URL,http://127.0.0.1:8001/v1}
