@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 from gymnasium import spaces
 
 from aegis_gym.envs.scene import SceneInterface
@@ -36,3 +37,19 @@ def require_info(info: dict[str, Any], key: str, consumer: str, producer: str) -
         )
     return info[key]
 
+
+
+def require_positive(name: str, value: Any) -> None:
+    """``ValueError`` unless ``value`` is a number > 0 (NaN fails too)."""
+    try:
+        positive = float(value) > 0.0
+    except (TypeError, ValueError):
+        positive = False
+    if not positive:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+
+
+def require_count(name: str, value: Any) -> None:
+    """``ValueError`` unless ``value`` is an int >= 1 (bools refused)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be an int >= 1, got {value!r}")

@@ -7,7 +7,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from aegis_gym.wrappers._checks import require_scene
+from aegis_gym.wrappers._checks import require_positive, require_scene
 
 CRITERIA = ("any", "displacement", "contact")
 
@@ -54,8 +54,7 @@ class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         require_scene(env, "CollisionMonitorWrapper")
         if not isinstance(terminate_on_collision, (bool, np.bool_)):
             raise TypeError(f"terminate_on_collision must be a bool, got {terminate_on_collision!r}")
-        if not float(displacement_threshold_m) > 0.0:
-            raise ValueError(f"displacement_threshold_m must be > 0, got {displacement_threshold_m!r}")
+        require_positive("displacement_threshold_m", displacement_threshold_m)
         if criterion not in CRITERIA:
             raise ValueError(f"criterion must be one of {list(CRITERIA)}, got {criterion!r}")
         gym.utils.RecordConstructorArgs.__init__(

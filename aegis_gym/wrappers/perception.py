@@ -32,7 +32,7 @@ from aegis_gym.perception.identify import (
     preferred_names_for_suite,
 )
 from aegis_gym.perception.pointcloud import masked_cloud
-from aegis_gym.wrappers._checks import require_info, require_scene
+from aegis_gym.wrappers._checks import require_count, require_info, require_positive, require_scene
 
 IDENTIFY_METHODS = ("oracle", "vlm")
 GROUND_METHODS = ("segmentation", "groundingdino")
@@ -149,12 +149,10 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ValueError("identify='vlm' needs vlm=VLMClient(...) or its keyword arguments (base_url, model, ...)")
         if not 0.0 < float(keep_fraction) <= 1.0:
             raise ValueError(f"keep_fraction must lie in (0, 1], got {keep_fraction!r}")
-        if voxel_size is not None and not float(voxel_size) > 0.0:
-            raise ValueError(f"voxel_size must be > 0 or None, got {voxel_size!r}")
-        if not float(eps_scale) > 0.0:
-            raise ValueError(f"eps_scale must be > 0, got {eps_scale!r}")
-        if isinstance(min_points, bool) or int(min_points) != min_points or min_points < 1:
-            raise ValueError(f"min_points must be an int >= 1, got {min_points!r}")
+        if voxel_size is not None:
+            require_positive("voxel_size (or None)", voxel_size)
+        require_positive("eps_scale", eps_scale)
+        require_count("min_points", min_points)
         gym.utils.RecordConstructorArgs.__init__(
             self,
             identify=identify,
@@ -404,12 +402,9 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         keywords = (tall_object_keywords,) if isinstance(tall_object_keywords, str) else tuple(tall_object_keywords)
         if not all(isinstance(k, str) and k for k in keywords):
             raise ValueError(f"tall_object_keywords must be non-empty strings, got {tall_object_keywords!r}")
-        if isinstance(min_points, bool) or int(min_points) != min_points or min_points < 1:
-            raise ValueError(f"min_points must be an int >= 1, got {min_points!r}")
-        if not float(min_semi_axis) > 0.0:
-            raise ValueError(f"min_semi_axis must be > 0, got {min_semi_axis!r}")
-        if isinstance(max_obstacles, bool) or int(max_obstacles) != max_obstacles or max_obstacles < 1:
-            raise ValueError(f"max_obstacles must be an int >= 1, got {max_obstacles!r}")
+        require_count("min_points", min_points)
+        require_positive("min_semi_axis", min_semi_axis)
+        require_count("max_obstacles", max_obstacles)
         gym.utils.RecordConstructorArgs.__init__(
             self,
             ee_semi_axes=ee_semi_axes,
