@@ -53,7 +53,7 @@ resume:
 hydra:
   callbacks:
     multirun_report:               # after -m: one merged table in <sweep dir>/report/
-      _target_: aegis_gym.pipeline.report.MultirunReport
+      _target_: aegis_gym.pipeline.callbacks.MultirunReport
   run:
     dir: runs/${experiment_name}/${policy.name}-${oc.select:filter.name,none}
   sweep:

@@ -91,26 +91,3 @@ def main(argv: Sequence[str] | None = None) -> int:
 if __name__ == "__main__":
     raise SystemExit(main())
 
-
-class MultirunReport:
-    """Hydra callback: after a multirun, merge its jobs into ``<sweep dir>/report/``.
-
-    Registered in ``conf/config.yaml`` under ``hydra.callbacks``, so ``python run.py -m
-    +filter=aegis,aegis_t`` ends with one table comparing the jobs side by side (the same files
-    ``aegis-gym report <sweep dir>`` writes). With the Slurm launcher it runs once every job has
-    finished, on the submitting machine.
-    """
-
-    def on_multirun_end(self, config: Any, **kwargs: Any) -> None:
-        sweep_dir = Path(str(config.hydra.sweep.dir))
-        try:
-            records, traces = load_runs([sweep_dir])
-        except FileNotFoundError:
-            print(f"multirun report: no episodes.jsonl under {sweep_dir}", flush=True)
-            return
-        from omegaconf import OmegaConf
-
-        plots = bool(OmegaConf.select(config, "output.plots", default=True))
-        _, paths = write_report(records, sweep_dir / "report", traces, plots=plots)
-        print(f"multirun report ({len(records)} episodes): {paths['table_md']}", flush=True)
-        print(paths["table_md"].read_text(encoding="utf-8"), flush=True)
