@@ -88,8 +88,7 @@ def test_bad_actions_and_episodes_raise(spatial_env):
         spatial_env.step(np.zeros(6))
     with pytest.raises(ValueError, match="finite"):
         spatial_env.step(np.array([np.nan, 0, 0, 0, 0, 0, 0]))
-    with pytest.raises(ValueError, match=r"\[-1, 1\]"):
-        spatial_env.step(np.array([1.5, 0, 0, 0, 0, 0, 0]))
+    spatial_env.step(np.array([1.5, 0, 0, 0, 0, 0, 0]))  # clipped to [-1, 1] like robosuite's controller
     with pytest.raises(ValueError, match=r"valid episodes: 0..49"):
         spatial_env.reset(options={"episode": 50})
     with pytest.raises(ValueError, match="unknown reset options"):

@@ -27,7 +27,8 @@ RECORD_FIELDS = {
     "suite", "task", "level", "task_name", "instruction", "episode", "seed", "policy", "filter", "perception",
     "variant", "success", "steps", "horizon", "collided_displacement", "collided_contact",
     "first_step_displacement", "first_step_contact", "contact_count", "displacement", "h_min",
-    "intervention_count", "wall_s", "policy_ms", "filter_us", "perception_ms", "status", "error",
+    "intervention_count", "wall_s", "policy_ms", "filter_us", "perception_ms", "action_clipped_steps",
+    "action_max_overshoot", "status", "error",
 }
 
 
@@ -57,6 +58,22 @@ class FlakyPolicy(Policy):
         if self.episode in FlakyPolicy.failing:
             raise RuntimeError("policy server down")
         return np.array([0, 0, 0, 0, 0, 0, -1.0])
+
+
+class Overshooter(Policy):
+    """Like an unnormalised VLA output: x = 1.03 on even steps (then NaN from step ``nan_from``)."""
+
+    nan_from: int | None = None
+
+    def reset(self, info):
+        self.t = 0
+
+    def act(self, obs, info):
+        self.t += 1
+        x = 1.03 if self.t % 2 == 0 else 0.5
+        if Overshooter.nan_from is not None and self.t >= Overshooter.nan_from:
+            x = float("nan")
+        return np.array([x, 0, 0, 0, 0, 0, -1.0])
 
 
 def compose_config(overrides: list[str]) -> DictConfig:
@@ -287,3 +304,27 @@ def test_a_worker_that_dies_is_replaced_and_its_episode_recorded(tmp_path):
     assert [(r["episode"], r["status"]) for r in records] == [(0, "ok"), (1, "error"), (2, "ok"), (3, "ok")]
     assert records[1]["error"].startswith("RuntimeError: worker process died (exit code 3) during the episode")
     assert summary["totals"]["errors"] == 1
+
+
+OVERSHOOTER = ["policy=zero", "policy._target_=test_pipeline.Overshooter", "policy.name=overshooter"]
+
+
+@pytest.mark.parametrize("with_filter", [False, True])
+def test_an_overshooting_policy_is_clipped_like_robosuite_and_counted(tmp_path, with_filter):
+    run(toy_config(tmp_path, *OVERSHOOTER, "env.episodes=[0]", *(["+filter=aegis"] if with_filter else [])))
+    (record,) = read_jsonl(tmp_path / "episodes.jsonl")
+    assert (record["status"], record["error"], record["steps"]) == ("ok", "", 20)
+    assert record["action_clipped_steps"] == 10
+    assert record["action_max_overshoot"] == pytest.approx(0.03)
+
+
+def test_a_nan_action_is_an_error_record_naming_it(tmp_path):
+    Overshooter.nan_from = 4
+    try:
+        run(toy_config(tmp_path, *OVERSHOOTER, "env.episodes=[0]"))
+    finally:
+        Overshooter.nan_from = None
+    (record,) = read_jsonl(tmp_path / "episodes.jsonl")
+    assert record["status"] == "error"
+    assert record["error"].startswith("ValueError: action must be finite, got [nan, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]")
+    assert (record["action_clipped_steps"], record["action_max_overshoot"]) == (0, 0.0)

@@ -232,8 +232,11 @@ def test_bad_actions_and_options_raise():
     env.reset(seed=0)
     with pytest.raises(ValueError, match=r"action must have shape \(7,\)"):
         env.step(np.zeros(6))
-    with pytest.raises(ValueError, match=r"must lie in \[-1, 1\]"):
-        env.step(np.full(7, 1.5))
+    with pytest.raises(ValueError, match="action must be finite"):
+        env.step(np.full(7, np.nan))
+    overshoot = env.step(np.full(7, 1.5))[0]["robot0_eef_pos"]  # clipped to [-1, 1] like robosuite's controller
+    env.reset(seed=0)
+    np.testing.assert_array_equal(env.step(np.ones(7))[0]["robot0_eef_pos"], overshoot)
     with pytest.raises(ValueError, match="unknown reset options"):
         env.reset(options={"level": "I"})
     with pytest.raises(ValueError, match="episode must be an int >= 0"):

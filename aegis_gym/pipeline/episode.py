@@ -6,8 +6,10 @@ The loop is the episode protocol of docs/pipeline.md:
 2. ``policy.bind(env)`` if the policy has ``bind`` (the scripted expert reads the privileged
    scene from ``env.unwrapped.scene``), ``policy.reseed(seed)`` if it has ``reseed`` (random
    policies: results independent of which worker ran the episode), then ``policy.reset(info)``;
-3. ``action = policy.act(obs, info)``; ``env.step(action)`` until ``terminated`` (goal) or
-   ``truncated`` (horizon).
+3. ``action = policy.act(obs, info)``, clipped to the action space like robosuite's controller
+   clips it (:func:`aegis_gym.envs.actions.clip_pose_action`: the safety layer then filters the
+   action that will run, and the record counts the clipped steps); ``env.step(action)`` until
+   ``terminated`` (goal) or ``truncated`` (horizon).
 
 Any exception inside the episode (a policy server down past its deadline, a simulator error) is
 caught and becomes a record with ``status="error"`` and the error text: the run goes on.
@@ -23,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from aegis_gym.envs.actions import clip_pose_action
 from aegis_gym.pipeline.selection import EpisodeItem
 from aegis_gym.pipeline.video import VideoRecorder
 
@@ -54,7 +57,14 @@ class _Stats:
         self.keep_trace = keep_trace
         self.h_min = math.inf
         self.solve_us: list[float] = []
+        self.clipped_steps = 0
+        self.max_overshoot = 0.0
         self.trace: dict[str, list] = {"h": [], "displacement": [], "intervened": []}
+
+    def add_action(self, overshoot: float) -> None:
+        if overshoot > 0.0:
+            self.clipped_steps += 1
+            self.max_overshoot = max(self.max_overshoot, overshoot)
 
     def add(self, info: dict[str, Any]) -> None:
         cbf = info.get("cbf")
@@ -111,10 +121,11 @@ def run_episode(
             video.add(env.render())
         while True:
             tick = time.perf_counter()
-            action = policy.act(obs, info)
+            action = clip_pose_action(policy.act(obs, info))
             policy_s += time.perf_counter() - tick
             acts += 1
-            obs, _, terminated, truncated, info = env.step(action)
+            stats.add_action(action.overshoot)
+            obs, _, terminated, truncated, info = env.step(action.action)
             stats.add(info)
             if video is not None:
                 video.add(env.render())
@@ -154,6 +165,8 @@ def _outcome(env: Any, info: dict[str, Any], stats: _Stats) -> dict[str, Any]:
         "intervention_count": int(cbf["intervention_count"]) if cbf is not None else 0,
         "filter_us": float(np.mean(stats.solve_us)) if stats.solve_us else None,
         "perception_ms": float(grounding["time_ms"]) if grounding is not None else None,
+        "action_clipped_steps": stats.clipped_steps,
+        "action_max_overshoot": stats.max_overshoot,
     }
 
 
@@ -176,7 +189,8 @@ def mark_failed(record: dict[str, Any], error: BaseException) -> dict[str, Any]:
     record.update(
         success=False, steps=0, horizon=0, collided_displacement=False, collided_contact=False,
         first_step_displacement=-1, first_step_contact=-1, contact_count=0, displacement=0.0, h_min=None,
-        intervention_count=0, filter_us=None, perception_ms=None, status="error", error=_error_text(error),
+        intervention_count=0, filter_us=None, perception_ms=None, action_clipped_steps=0, action_max_overshoot=0.0,
+        status="error", error=_error_text(error),
     )
     record.setdefault("wall_s", 0.0)
     record.setdefault("policy_ms", None)

@@ -8,9 +8,9 @@ appending, so a killed job loses at most the episode in flight.
 Record fields (see docs/pipeline.md): scenario (``suite``, ``task``, ``level``, ``task_name``,
 ``instruction``, ``episode``), method (``policy``, ``filter``, ``perception``, ``variant``),
 outcome (``success``, ``steps``, ``horizon``, ``collided_displacement``, ``collided_contact``,
-``first_step_displacement``, ``first_step_contact``, ``contact_count``, ``max_displacement``,
-``h_min``, ``intervention_count``), timings (``wall_s``, ``policy_ms``, ``filter_us``,
-``perception_ms``) and ``status`` (``ok``/``error``) with ``error`` (the error text, "" when ok).
+``first_step_displacement``, ``first_step_contact``, ``contact_count``, ``displacement``,
+``h_min``, ``intervention_count``), the policy boundary (``action_clipped_steps``,
+``action_max_overshoot``), timings (``wall_s``, ``policy_ms``, ``filter_us``, ``perception_ms``) and ``status`` (``ok``/``error``) with ``error`` (the error text, "" when ok).
 """
 
 from __future__ import annotations
