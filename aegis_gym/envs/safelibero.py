@@ -29,6 +29,7 @@ from gymnasium import spaces
 
 from aegis_gym.envs import datapack
 from aegis_gym.envs.actions import check_pose_action
+from aegis_gym.envs.contacts import IMMOBILE, OTHER, WATCHED, SubstepContactLog
 from aegis_gym.envs.scene import CameraFrame
 
 CAMERAS = ("agentview", "robot0_eye_in_hand", "backview")
@@ -36,6 +37,7 @@ WAIT_ACTION = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
 FIXTURE_SEED = 0
 PLACEMENT_RETRIES = 100
 _MJ_OBJ_GEOM = 5  # mujoco.mjtObj.mjOBJ_GEOM
+SUPPORT_NORMAL_Z = np.cos(np.deg2rad(45.0))  # a resting contact's normal is within 45° of vertical
 
 
 def _camera_shape(camera_size: int | tuple[int, int], name: str) -> tuple[int, int]:
@@ -212,12 +214,30 @@ class SafeLiberoEnv(gym.Env):
             model.mat_reflectance[:] = 0.0
         self._instruction = libero_compat.instruction(self.scenario.bddl_path)
         self._scene = SafeLiberoScene(self)
+        self._record_substeps_of_robosuite_loop()
         expected = 1 + model.nq + model.nv
         if self.init_states.shape[1] != expected:
             raise datapack.DataPackError(
                 f"{self.scenario.init_path.name}: rows have {self.init_states.shape[1]} values but the model's "
                 f"flattened state has {expected}; the obstacle assets of the pack do not match its init files"
             )
+
+    def _record_substeps_of_robosuite_loop(self) -> None:
+        """Feed the scene's substep contact log from robosuite's own stepping loop.
+
+        robosuite's ``step`` calls ``_update_observables()`` right after every ``sim.step()``; this
+        instance's method is wrapped so the scene sees each physics substep (forced updates, made
+        outside the loop, are not substeps).
+        """
+        update_observables = self._sim_env._update_observables
+        scene = self._scene
+
+        def _update_observables(force: bool = False) -> None:
+            update_observables(force)
+            if not force:
+                scene.after_substep()
+
+        self._sim_env._update_observables = _update_observables
 
     @property
     def scene(self) -> SafeLiberoScene:
@@ -288,6 +308,7 @@ class SafeLiberoEnv(gym.Env):
     def step(self, action):
         action = self._check_action(action)
         self._scene.make_render_context_current()
+        self._scene.begin_control_step()
         raw, _, _, _ = self._sim_env.step(action)
         self._steps += 1
         success = bool(self._sim_env._check_success())
@@ -382,9 +403,68 @@ class SafeLiberoScene:
         self._eef_body = model.body_name2id(robot.robot_model.eef_name)
         self._active: str | None = None
 
+        pedestal_categories = set(env.benchmark["pedestals"])
+        self.pedestals = sorted(
+            name for name, obj in self._objects.items() if getattr(obj, "category_name", None) in pedestal_categories
+        )
+        self._geom_owner, self._geom_object = self._owner_table(robot_root)
+        codes = np.full(raw_model.ngeom, OTHER, dtype=np.int8)
+        codes[np.isin(geom_root, [self._root_body[name] for name in [*self._obstacle_list, *self.pedestals]])] = WATCHED
+        codes[np.asarray(raw_model.body_weldid)[np.asarray(raw_model.geom_bodyid)] == 0] = IMMOBILE
+        self.contact_log = SubstepContactLog(codes)
+        self._substep = 0
+        self._support: dict[str, str] = {}
+
+    def _owner_table(self, robot_root: int) -> tuple[list[tuple[str, str]], np.ndarray]:
+        """Per geom: ``(kind, name)`` and the index of its movable object in ``self._movable`` (-1: none)."""
+        model = self.sim.model
+        raw_model = model._model
+        parents = np.asarray(raw_model.body_parentid)
+        in_gripper = np.zeros(raw_model.nbody, dtype=bool)
+        in_gripper[self._eef_body] = True
+        for body in range(raw_model.nbody):  # parents precede children in MuJoCo's body order
+            in_gripper[body] |= body > 0 and in_gripper[parents[body]]
+        obstacles, pedestals = set(self._obstacle_list), set(self.pedestals)
+        self._movable = sorted(self._root_body)
+        object_of_root = {self._root_body[name]: index for index, name in enumerate(self._movable)}
+        fixture_of_root = {model.body_name2id(f.root_body): name for name, f in self.sim_env.fixtures_dict.items()}
+        owners: list[tuple[str, str]] = []
+        geom_object = np.full(raw_model.ngeom, -1, dtype=np.int64)
+        for geom, body in enumerate(np.asarray(raw_model.geom_bodyid)):
+            root = int(raw_model.body_rootid[body])
+            if in_gripper[body]:
+                owners.append(("gripper", model.body_id2name(int(body))))
+            elif root == robot_root:
+                owners.append(("arm", model.body_id2name(int(body))))
+            elif root in object_of_root:
+                name = self._movable[object_of_root[root]]
+                kind = "obstacle" if name in obstacles else "pedestal" if name in pedestals else "object"
+                owners.append((kind, name))
+                geom_object[geom] = object_of_root[root]
+            elif root == 0:
+                owners.append(("world", "world"))
+            else:
+                owners.append(("fixture", fixture_of_root.get(root) or model.body_id2name(root)))
+        return owners, geom_object
+
     # ------------------------------------------------------------------ episode bookkeeping
+    def begin_control_step(self) -> None:
+        """Start a new control step: the substep contact log restarts at substep 0."""
+        self.contact_log.clear()
+        self._substep = 0
+
+    def after_substep(self) -> None:
+        """Record the contacts present after one physics substep of the current control step."""
+        data = self.sim.data._data
+        if data.ncon:
+            self.contact_log.record(self._substep, data.contact.geom)
+        self._substep += 1
+
     def mark_episode_start(self) -> None:
-        """Pick the active obstacle after the wait steps (SafeLIBERO rule: z > 0, |x|, |y| < 0.5)."""
+        """After the wait steps: pick the active obstacle (SafeLIBERO rule: z > 0, |x|, |y| < 0.5),
+        find what each object rests on, and empty the substep contact log."""
+        self.begin_control_step()
+        self._support = self._find_supports()
         self._active = None
         best, best_dist = None, np.inf
         for name in self._obstacle_list:
@@ -499,6 +579,67 @@ class SafeLiberoScene:
             name = model.geom_id2name(int(robot_geom)) or f"geom{int(robot_geom)}"
             pairs.append((name, self._obstacle_list[self._geom_obstacle[obstacle_geom]]))
         return pairs
+
+    # ------------------------------------------------------------------ ContactScene
+    def substep_contacts(self) -> np.ndarray:
+        return self.contact_log.rows()
+
+    def geom_owner(self, geom: int) -> tuple[str, str]:
+        """``(kind, name)`` of geom id ``geom`` (a table lookup).
+
+        Kinds: ``gripper`` (the hand and its subtree; name = body), ``arm`` (the other robot links and
+        the mount; name = body), ``object`` / ``obstacle`` / ``pedestal`` (name = the object's BDDL
+        name), ``fixture`` (name = the fixture's name, ``table`` for the arena table), ``world``.
+        """
+        if isinstance(geom, bool) or not isinstance(geom, (int, np.integer)) or not 0 <= geom < len(self._geom_owner):
+            raise ValueError(f"geom must be a geom id in 0..{len(self._geom_owner) - 1}, got {geom!r}")
+        return self._geom_owner[int(geom)]
+
+    def pedestal_names(self) -> list[str]:
+        return list(self.pedestals)
+
+    def object_support(self, name: str) -> str:
+        """The movable object or pedestal ``name`` rested on after the wait steps (``""``: none).
+
+        A support touches ``name`` through a contact whose normal is within 45° of vertical, and its
+        collision geometry's centre lies lower; with several, the one with the most such contacts.
+        """
+        if name not in self._root_body:
+            raise ValueError(f"unknown object {name!r}; objects: {self._movable}")
+        return self._support.get(name, "")
+
+    def task_objects(self) -> list[str]:
+        """Objects and fixtures named in the BDDL goal (a region counts as the object it belongs to)."""
+        states = self.sim_env.object_states_dict
+        names: list[str] = []
+        for predicate in self.goal_predicates():
+            for argument in predicate[1:]:
+                if argument not in self._root_body and argument not in self.sim_env.fixtures_dict:
+                    argument = getattr(states.get(argument), "parent_name", None)
+                if argument and argument not in names:
+                    names.append(argument)
+        return names
+
+    def _find_supports(self) -> dict[str, str]:
+        data = self.sim.data._data
+        if data.ncon == 0:
+            return {}
+        geom = np.asarray(data.contact.geom)
+        first, second = self._geom_object[geom[:, 0]], self._geom_object[geom[:, 1]]
+        vertical = np.abs(np.asarray(data.contact.frame)[:, 2]) >= SUPPORT_NORMAL_Z
+        pairs = (first >= 0) & (second >= 0) & (first != second) & vertical
+        if not pairs.any():
+            return {}
+        involved = np.unique(np.concatenate([first[pairs], second[pairs]]))
+        centre_z = {int(i): float(self.object_bounds(self._movable[i]).mean(axis=0)[2]) for i in involved}
+        votes: dict[tuple[int, int], int] = {}
+        for a, b in zip(first[pairs].tolist(), second[pairs].tolist()):
+            upper, lower = (a, b) if centre_z[a] > centre_z[b] else (b, a)
+            votes[upper, lower] = votes.get((upper, lower), 0) + 1
+        support: dict[str, str] = {}
+        for (upper, lower), count in sorted(votes.items(), key=lambda item: -item[1]):
+            support.setdefault(self._movable[upper], self._movable[lower])
+        return support
 
     def obstacle_geom_corners(self, obstacle: str) -> np.ndarray:
         if obstacle not in self.obstacle_collision_geoms:

@@ -71,3 +71,29 @@ class SceneInterface(Protocol):
 
     def workspace_bounds(self) -> np.ndarray:
         """(3, 2) world-frame [min, max] box in which obstacle points are kept."""
+
+
+@runtime_checkable
+class ContactScene(SceneInterface, Protocol):
+    """A scene that also reports what touched what between control steps, and who owns each geom.
+
+    What a collision monitor reads to find the body that first disturbed an obstacle. Both aegis_gym
+    scenes implement it; the perception and CBF wrappers need only :class:`SceneInterface`.
+    """
+
+    def substep_contacts(self) -> np.ndarray:
+        """(n, 3) int64 rows ``(substep, geom1, geom2)``: every contact after any physics substep of the
+        last control step in which a watched geom (obstacles, pedestals) took part; (0, 3) after reset.
+        See :mod:`aegis_gym.envs.contacts` for which contacts are kept."""
+
+    def geom_owner(self, geom: int) -> tuple[str, str]:
+        """``(kind, name)`` of a geom id; kind is one of :data:`aegis_gym.envs.contacts.OWNER_KINDS`."""
+
+    def pedestal_names(self) -> list[str]:
+        """Names of the pedestal objects (movable supports that are not obstacles)."""
+
+    def object_support(self, name: str) -> str:
+        """The movable object or pedestal that ``name`` rested on after the wait; ``""`` for a fixture/the table."""
+
+    def task_objects(self) -> list[str]:
+        """The objects named in the task's goal, in order of first mention."""

@@ -251,6 +251,7 @@ class ToyEllipsoidEnv(gym.Env):
         self._gripper = np.array([GRIPPER_OPEN, -GRIPPER_OPEN])
         self.goal = np.zeros(3)
         self._contacts: list[tuple[str, str]] = []
+        self._contact_rows = np.zeros((0, 3), dtype=np.int64)
         self._rays: dict[tuple[str, int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._episode = -1
         self._steps = 0
@@ -299,6 +300,7 @@ class ToyEllipsoidEnv(gym.Env):
         self._ee_quat = HOME_QUAT.copy()
         self._gripper = np.array([GRIPPER_OPEN, -GRIPPER_OPEN])
         self._contacts = []
+        self._contact_rows = np.zeros((0, 3), dtype=np.int64)
         return self._observation(), self._info(self._success())
 
     def step(self, action):
@@ -313,6 +315,9 @@ class ToyEllipsoidEnv(gym.Env):
         finger = self._gripper[0] + np.clip(target - self._gripper[0], -GRIPPER_RATE, GRIPPER_RATE)
         self._gripper = np.array([finger, -finger]).clip(-GRIPPER_OPEN, GRIPPER_OPEN)
         self._contacts = self._push_touched_obstacles(self.step_length * action[:3])
+        self._contact_rows = np.array(
+            [[0, EE_ID, FIRST_OBSTACLE_ID + self._names.index(name)] for _, name in self._contacts], dtype=np.int64
+        ).reshape(-1, 3)
         self._steps += 1
         success = self._success()
         truncated = self._steps >= self.horizon and not success
@@ -489,6 +494,36 @@ class ToyEllipsoidEnv(gym.Env):
 
     def obstacle_contacts(self) -> list[tuple[str, str]]:
         return list(self._contacts)
+
+    # ------------------------------------------------------------------ ContactScene
+    def substep_contacts(self) -> np.ndarray:
+        """The last step's contacts as rows ``(0, EE_ID, obstacle id)``: the toy's step is one move (substep 0)."""
+        return self._contact_rows.copy()
+
+    def geom_owner(self, geom: int) -> tuple[str, str]:
+        """``(kind, name)`` of a toy geom id (the segmentation ids: table, end-effector, obstacles)."""
+        if isinstance(geom, bool) or not isinstance(geom, (int, np.integer)):
+            raise ValueError(f"geom must be an int geom id, got {geom!r}")
+        if geom == TABLE_ID:
+            return "fixture", "table"
+        if geom == EE_ID:
+            return "gripper", EE_GEOM
+        if FIRST_OBSTACLE_ID <= geom < FIRST_OBSTACLE_ID + len(self._names):
+            return "obstacle", self._names[geom - FIRST_OBSTACLE_ID]
+        raise ValueError(f"unknown geom {geom!r}; toy geom ids: 0..{FIRST_OBSTACLE_ID + len(self._names) - 1}")
+
+    def pedestal_names(self) -> list[str]:
+        """The toy has no pedestals."""
+        return []
+
+    def object_support(self, name: str) -> str:
+        """Every toy obstacle rests on the table: ``""``."""
+        self._index(name)
+        return ""
+
+    def task_objects(self) -> list[str]:
+        """The toy's goal is a position, not an object: ``[]``."""
+        return []
 
     def obstacle_geom_corners(self, obstacle: str) -> np.ndarray:
         ellipsoid = self._obstacle(self._index(obstacle))
