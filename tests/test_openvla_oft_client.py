@@ -259,9 +259,9 @@ def test_dead_server_fails_within_the_deadline_naming_url_and_fix():
 
 
 def test_bad_arguments_and_inputs_fail_fast():
-    with pytest.raises(ValueError, match="max_retries must be >= 0, got -1"):
+    with pytest.raises(ValueError, match="max_retries must be an integer >= 0; got -1"):
         OpenVLAOFTPolicy(max_retries=-1)
-    with pytest.raises(ValueError, match="resize must be >= 1, got 0"):
+    with pytest.raises(ValueError, match="resize must be an integer >= 1; got 0"):
         OpenVLAOFTPolicy(resize=0)
     assert OpenVLAOFTPolicy(host="https://vla.example.org/", port=None).url == "https://vla.example.org/act"
     obs = observation()

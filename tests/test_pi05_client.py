@@ -14,8 +14,6 @@ import pytest
 import websockets.exceptions
 import websockets.sync.server
 
-from aegis_gym.policies import _remote
-from aegis_gym.policies._remote import RetryBudget
 from aegis_gym.policies.errors import PolicyServerError, PolicyServerTimeout, PolicyServerUnreachable
 from aegis_gym.policies.pi05 import Pi05Policy, pack, unpack
 from aegis_gym.policies.preprocess import resize_with_pad, rotate_180
@@ -229,6 +227,22 @@ def test_chunks_execute_in_order_with_replanning_every_five_steps():
         assert len(server.requests) == 3 and policy.queries == 3
 
 
+def test_needs_images_exactly_on_the_steps_that_query_the_server():
+    state_only = {k: v for k, v in observation().items() if not k.endswith("_image")}
+    with OpenpiServer() as server:
+        policy = client(server)
+        needs = []
+        for _ in range(12):
+            needs.append(policy.needs_images())
+            requests_before = len(server.requests)
+            policy.act(observation() if needs[-1] else state_only, {"instruction": INSTRUCTION})
+            assert len(server.requests) == requests_before + needs[-1]  # images read only when it said so
+        policy.reset({"instruction": INSTRUCTION})
+        assert policy.needs_images()
+        policy.close()
+    assert [i for i, need in enumerate(needs) if need] == [0, 5, 10]
+
+
 def test_replan_steps_is_configurable_and_reset_drops_the_queue():
     with OpenpiServer() as server:
         policy = client(server, replan_steps=3)
@@ -316,9 +330,9 @@ def test_reply_without_actions_is_an_error():
 
 
 def test_bad_arguments_and_inputs_fail_fast():
-    with pytest.raises(ValueError, match="replan_steps must be >= 1, got 0"):
+    with pytest.raises(ValueError, match="replan_steps must be an integer >= 1; got 0"):
         Pi05Policy(replan_steps=0)
-    with pytest.raises(ValueError, match="timeout_s must be > 0, got 0"):
+    with pytest.raises(ValueError, match="timeout_s must be a finite number > 0; got 0"):
         Pi05Policy(timeout_s=0)
     with pytest.raises(ValueError, match="host must be a non-empty"):
         Pi05Policy(host="")
@@ -331,15 +345,3 @@ def test_bad_arguments_and_inputs_fail_fast():
     with pytest.raises(ValueError, match=r"obs\['agentview_image'\] must be an \(H, W, 3\) uint8 image"):
         policy.build_request(obs, {"instruction": INSTRUCTION})
 
-
-def test_retry_budget_backs_off_exponentially_and_respects_limits(monkeypatch):
-    sleeps: list[float] = []
-    monkeypatch.setattr(_remote.time, "sleep", sleeps.append)
-    budget = RetryBudget(deadline_s=10.0, max_retries=3, initial_delay_s=0.1, max_delay_s=0.3)
-    assert [budget.wait_after_failure() for _ in range(4)] == [True, True, True, False]
-    assert sleeps == pytest.approx([0.1, 0.2, 0.3])
-    sleeps.clear()
-    short = RetryBudget(deadline_s=0.05, max_retries=0, initial_delay_s=1.0)
-    assert short.wait_after_unreachable() and sleeps[0] <= 0.05
-    with pytest.raises(ValueError, match="max_retries must be >= 0, got -1"):
-        RetryBudget(deadline_s=1.0, max_retries=-1)

@@ -47,9 +47,11 @@ def test_random_policy_gripper_fixed_or_random_sign():
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"scale": 0.0}, r"scale must be in \(0, 1\], got 0.0"),
-        ({"scale": 1.5}, r"scale must be in \(0, 1\], got 1.5"),
-        ({"gripper": 2.0}, r"gripper must be None or in \[-1, 1\], got 2.0"),
+        ({"scale": 0.0}, r"scale must be a finite number in \(0.0, 1.0\]; got 0.0"),
+        ({"scale": 1.5}, r"scale must be a finite number in \(0.0, 1.0\]; got 1.5"),
+        ({"gripper": 2.0}, r"gripper must be a finite number in \[-1.0, 1.0\]; got 2.0"),
+        ({"scale": True}, r"scale must be a finite number in \(0.0, 1.0\]; got True"),
+        ({"seed": 1.5}, r"seed must be an integer >= 0; got 1.5"),
     ],
 )
 def test_random_policy_rejects_bad_arguments(kwargs, message):
@@ -97,3 +99,24 @@ def test_register_policy(monkeypatch):
         register_policy("zero", "aegis_gym.policies.simple:ZeroPolicy")
     with pytest.raises(ValueError, match="target must look like 'package.module:ClassName', got 'ZeroPolicy'"):
         register_policy("bare", "ZeroPolicy")
+
+
+class StateOnly(Policy):
+    def act(self, obs, info):
+        return np.zeros(7)
+
+
+def test_optional_hooks_are_declared_on_policy_with_safe_defaults():
+    policy = StateOnly()
+    assert policy.check_connection() is None
+    assert policy.bind(object()) is None and policy.reseed(3) is None and policy.reset({}) is None
+    assert policy.needs_images() is True  # the safe answer for a policy that does not say
+    policy.close()
+    policy.close()
+
+
+@pytest.mark.parametrize("name", ["zero", "random", "scripted"])
+def test_policies_without_image_inputs_never_ask_for_images(name):
+    policy = make_policy(name)
+    assert policy.needs_images() is False
+    assert policy.check_connection() is None

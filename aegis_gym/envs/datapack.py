@@ -24,6 +24,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from aegis_gym.errors import AegisGymError
+
 ENV_VAR = "AEGIS_SAFELIBERO_ROOT"
 SUITES = ("spatial", "object", "goal", "long")
 LEVELS = ("I", "II")
@@ -34,7 +36,7 @@ RELEASE_URL = "https://github.com/THU-RCSCT/vlsa-aegis/archive/refs/heads/main.z
 PACK_MEMBERS = ("bddl_files", "init_files", "assets/obstacle_objects", "benchmark.yaml")
 
 
-class DataPackError(FileNotFoundError):
+class DataPackError(AegisGymError, FileNotFoundError):
     """The SafeLIBERO data pack is missing or incomplete."""
 
 

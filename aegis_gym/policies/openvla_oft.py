@@ -21,7 +21,7 @@ import json_numpy
 import numpy as np
 import requests
 
-from aegis_gym.policies._remote import RemoteChunkedPolicy, RetryBudget
+from aegis_gym.policies._remote import RemoteChunkedPolicy
 from aegis_gym.policies.errors import PolicyServerError, PolicyServerTimeout, PolicyServerUnreachable
 from aegis_gym.policies.preprocess import (
     AGENTVIEW_IMAGE,
@@ -31,6 +31,7 @@ from aegis_gym.policies.preprocess import (
     resize_jpeg_lanczos,
     rotate_180,
 )
+from aegis_gym.retry import RetryBudget
 
 START_SERVER_HINT = (
     "start OpenVLA-OFT's `python vla-scripts/deploy.py --pretrained_checkpoint <LIBERO checkpoint> "

@@ -23,7 +23,7 @@ import websockets.exceptions
 import websockets.sync.client
 import websockets.uri
 
-from aegis_gym.policies._remote import RemoteChunkedPolicy, RetryBudget
+from aegis_gym.policies._remote import RemoteChunkedPolicy
 from aegis_gym.policies.errors import PolicyServerError, PolicyServerTimeout, PolicyServerUnreachable
 from aegis_gym.policies.preprocess import (
     AGENTVIEW_IMAGE,
@@ -33,6 +33,7 @@ from aegis_gym.policies.preprocess import (
     resize_with_pad,
     rotate_180,
 )
+from aegis_gym.retry import RetryBudget
 
 START_SERVER_HINT = (
     "start openpi's server on the GPU machine (in the openpi repo: "

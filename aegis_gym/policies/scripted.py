@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from aegis_gym.checks import positive_float
 from aegis_gym.geometry import matrix_to_quat, quat_to_axis_angle, quat_to_matrix
 from aegis_gym.policies.base import Policy
 
@@ -69,16 +70,15 @@ class ScriptedExpert(Policy):
     """
 
     def __init__(self, transport_clearance: float = 0.10, position_gain: float = 12.0, rotation_gain: float = 1.5) -> None:
-        for name, value in (("transport_clearance", transport_clearance), ("position_gain", position_gain),
-                            ("rotation_gain", rotation_gain)):
-            if not np.isfinite(value) or value <= 0:
-                raise ValueError(f"{name} must be a positive number, got {value!r}")
-        self.transport_clearance = float(transport_clearance)
-        self.position_gain = float(position_gain)
-        self.rotation_gain = float(rotation_gain)
+        self.transport_clearance = positive_float("transport_clearance", transport_clearance)
+        self.position_gain = positive_float("position_gain", position_gain)
+        self.rotation_gain = positive_float("rotation_gain", rotation_gain)
         self._scene = None
         self._plan: list = []
         self._target_rotation = np.eye(3)
+
+    def needs_images(self) -> bool:
+        return False  # privileged: reads poses from the scene, never the observation's images
 
     def bind(self, env) -> None:
         """Attach to a SafeLIBERO env (reads ``env.unwrapped.scene``)."""

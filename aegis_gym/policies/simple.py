@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 
+from aegis_gym.checks import count, float_in
 from aegis_gym.policies.base import Policy
 
 GRIPPER_OPEN = -1.0
@@ -23,6 +24,9 @@ class ZeroPolicy(Policy):
         action = np.zeros(7)
         action[6] = GRIPPER_OPEN
         return action
+
+    def needs_images(self) -> bool:
+        return False
 
 
 class RandomPolicy(Policy):
@@ -46,18 +50,17 @@ class RandomPolicy(Policy):
     """
 
     def __init__(self, seed: int = 0, scale: float = 1.0, gripper: float | None = GRIPPER_OPEN) -> None:
-        if not 0.0 < scale <= 1.0:
-            raise ValueError(f"scale must be in (0, 1], got {scale!r}")
-        if gripper is not None and not -1.0 <= gripper <= 1.0:
-            raise ValueError(f"gripper must be None or in [-1, 1], got {gripper!r}")
-        self.scale = float(scale)
-        self.gripper = None if gripper is None else float(gripper)
+        self.scale = float_in("scale", scale, 0.0, 1.0, low_open=True)
+        self.gripper = None if gripper is None else float_in("gripper", gripper, -1.0, 1.0)
         self.reseed(seed)
 
     def reseed(self, seed: int) -> None:
         """Restart the generator from ``seed``."""
-        self.seed = int(seed)
+        self.seed = count("seed", seed, minimum=0)
         self.np_random = np.random.default_rng(self.seed)
+
+    def needs_images(self) -> bool:
+        return False
 
     def act(self, obs: dict[str, Any], info: dict[str, Any]) -> np.ndarray:
         action = np.empty(7)
