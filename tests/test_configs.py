@@ -11,7 +11,7 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException, MissingConfigException
 from omegaconf import OmegaConf, open_dict
 
-from aegis_gym.pipeline.runner import method_names
+from aegis_gym.pipeline.settings import method_names
 from aegis_gym.pipeline.selection import parse_episodes, plan_episodes
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -28,7 +28,7 @@ RECORD_FIELDS = {
     "variant", "success", "steps", "horizon", "collided_displacement", "collided_contact",
     "first_step_displacement", "first_step_contact", "contact_count", "displacement", "h_min",
     "intervention_count", "wall_s", "policy_ms", "filter_us", "perception_ms", "action_clipped_steps",
-    "action_max_overshoot", "status", "error",
+    "action_max_overshoot", "rendered_steps", "status", "error",
 }
 
 

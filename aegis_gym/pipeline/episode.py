@@ -2,17 +2,22 @@
 
 The loop is the episode protocol of docs/pipeline.md:
 
-1. ``obs, info = env.reset(seed=seed, options={"episode": k})`` (the env runs the wait steps);
-2. ``policy.bind(env)`` if the policy has ``bind`` (the scripted expert reads the privileged
-   scene from ``env.unwrapped.scene``), ``policy.reseed(seed)`` if it has ``reseed`` (random
-   policies: results independent of which worker ran the episode), then ``policy.reset(info)``;
+1. ``obs, info = env.reset(seed=seed, options={"episode": k})`` (the env runs the wait steps and
+   renders the first observation);
+2. ``policy.bind(env)`` (the scripted expert reads the privileged scene from
+   ``env.unwrapped.scene``), ``policy.reseed(seed)`` (random policies: results independent of
+   which worker ran the episode), ``policy.reset(info)``;
 3. ``action = policy.act(obs, info)``, clipped to the action space like robosuite's controller
    clips it (:func:`aegis_gym.envs.actions.clip_pose_action`: the safety layer then filters the
-   action that will run, and the record counts the clipped steps); ``env.step(action)`` until
+   action that will run, and the record counts the clipped steps); if ``policy.needs_images()``,
+   ``env.unwrapped.request_images()`` so the next observation is rendered (envs built with
+   ``observation_images="on_request"`` render nothing otherwise); ``env.step(action)``; until
    ``terminated`` (goal) or ``truncated`` (horizon).
 
-Any exception inside the episode (a policy server down past its deadline, a simulator error) is
-caught and becomes a record with ``status="error"`` and the error text: the run goes on.
+Any exception inside the episode (a policy server down past its deadline, a simulator error, a
+NaN action) is caught and becomes a record with ``status="error"`` and the error text: the run
+goes on. :class:`EpisodeRunner` runs many episodes with one policy, keeping the simulator of the
+current scenario between them.
 """
 
 from __future__ import annotations
@@ -26,8 +31,11 @@ from typing import Any
 import numpy as np
 
 from aegis_gym.envs.actions import clip_pose_action
-from aegis_gym.pipeline.selection import EpisodeItem
-from aegis_gym.pipeline.video import VideoRecorder
+from aegis_gym.pipeline.build import build_env, build_policy
+from aegis_gym.pipeline.selection import EpisodeItem, Scenario
+from aegis_gym.pipeline.settings import RunSettings
+from aegis_gym.pipeline.video import VideoRecorder, video_support
+from aegis_gym.policies.base import Policy
 
 _MONITOR_HINT = "info has no 'collision' key: the CollisionMonitorWrapper must be the outermost wrapper"
 
@@ -59,6 +67,7 @@ class _Stats:
         self.solve_us: list[float] = []
         self.clipped_steps = 0
         self.max_overshoot = 0.0
+        self.rendered_steps = 0
         self.trace: dict[str, list] = {"h": [], "displacement": [], "intervened": []}
 
     def add_action(self, overshoot: float) -> None:
@@ -67,6 +76,7 @@ class _Stats:
             self.max_overshoot = max(self.max_overshoot, overshoot)
 
     def add(self, info: dict[str, Any]) -> None:
+        self.rendered_steps += bool(info.get("images_rendered", False))
         cbf = info.get("cbf")
         h = math.inf
         if cbf is not None:
@@ -80,9 +90,17 @@ class _Stats:
             self.trace["intervened"].append(bool(cbf["intervened"]) if cbf is not None else False)
 
 
+def supports_image_requests(env: Any) -> bool:
+    """Whether the base env renders on request (``env.unwrapped.request_images``, both aegis_gym envs).
+
+    A user's env without the method renders as it always does; the loop then asks nothing.
+    """
+    return callable(getattr(env.unwrapped, "request_images", None))
+
+
 def run_episode(
     env: Any,
-    policy: Any,
+    policy: Policy,
     item: EpisodeItem,
     method: dict[str, str],
     *,
@@ -97,7 +115,7 @@ def run_episode(
         policy: an :class:`aegis_gym.policies.base.Policy`.
         item: scenario and episode index.
         method: ``policy``, ``filter``, ``perception``, ``variant`` names copied into the record.
-        seed: passed to ``env.reset`` and to ``policy.reseed`` when the policy has it.
+        seed: passed to ``env.reset`` and to ``policy.reseed``.
         keep_trace: also return per-step ``h``, ``displacement`` and ``intervened`` lists.
         video: a recorder to which the upright agent view of every step is added.
 
@@ -110,12 +128,12 @@ def run_episode(
     policy_s = 0.0
     acts = 0
     start = time.perf_counter()
+    request_images = env.unwrapped.request_images if supports_image_requests(env) else None
     try:
         obs, info = env.reset(seed=seed, options={"episode": item.episode})
         record["task_name"], record["instruction"] = str(info["task_name"]), str(info["instruction"])
-        for hook, argument in (("bind", env), ("reseed", seed)):
-            if callable(getattr(policy, hook, None)):
-                getattr(policy, hook)(argument)
+        policy.bind(env)
+        policy.reseed(seed)
         policy.reset(info)
         if video is not None:
             video.add(env.render())
@@ -125,6 +143,8 @@ def run_episode(
             policy_s += time.perf_counter() - tick
             acts += 1
             stats.add_action(action.overshoot)
+            if request_images is not None and policy.needs_images():
+                request_images()
             obs, _, terminated, truncated, info = env.step(action.action)
             stats.add(info)
             if video is not None:
@@ -167,6 +187,7 @@ def _outcome(env: Any, info: dict[str, Any], stats: _Stats) -> dict[str, Any]:
         "perception_ms": float(grounding["time_ms"]) if grounding is not None else None,
         "action_clipped_steps": stats.clipped_steps,
         "action_max_overshoot": stats.max_overshoot,
+        "rendered_steps": stats.rendered_steps,
     }
 
 
@@ -190,7 +211,7 @@ def mark_failed(record: dict[str, Any], error: BaseException) -> dict[str, Any]:
         success=False, steps=0, horizon=0, collided_displacement=False, collided_contact=False,
         first_step_displacement=-1, first_step_contact=-1, contact_count=0, displacement=0.0, h_min=None,
         intervention_count=0, filter_us=None, perception_ms=None, action_clipped_steps=0, action_max_overshoot=0.0,
-        status="error", error=_error_text(error),
+        rendered_steps=0, status="error", error=_error_text(error),
     )
     record.setdefault("wall_s", 0.0)
     record.setdefault("policy_ms", None)
@@ -201,3 +222,61 @@ def _error_text(error: BaseException) -> str:
     where = traceback.extract_tb(error.__traceback__)[-1] if error.__traceback__ else None
     at = f" (at {Path(where.filename).name}:{where.lineno})" if where else ""
     return f"{type(error).__name__}: {error}{at}"
+
+
+class EpisodeRunner:
+    """Runs episodes with one policy, keeping the current scenario's env for the next episode.
+
+    Used in the run's own process (``workers=1``) and in each worker process.
+
+    Args:
+        settings: the run's settings.
+        sampled: ``(scenario slug, episode)`` pairs whose h trace (and video) is kept.
+    """
+
+    def __init__(self, settings: RunSettings, sampled: set[tuple[str, int]]) -> None:
+        self.settings = settings
+        self.sampled = sampled
+        self.policy = build_policy(settings.policy)
+        self._env: Any = None
+        self._scenario: Scenario | None = None
+        self.videos = settings.output.video and video_support() is None
+
+    def prepare(self, scenario: Scenario) -> None:
+        """Build ``scenario``'s env now; errors propagate (the pre-start check of the run)."""
+        self._env_for(scenario)
+
+    def _env_for(self, scenario: Scenario) -> Any:
+        if scenario != self._scenario:
+            self._close_env()
+            self._env = build_env(self.settings, scenario)
+            self._scenario = scenario
+        return self._env
+
+    def _close_env(self) -> None:
+        if self._env is not None:
+            self._env.close()
+        self._env, self._scenario = None, None
+
+    def run(self, item: EpisodeItem) -> tuple[dict[str, Any], dict[str, Any] | None]:
+        """Run one episode; a failure (also while building its env) comes back as an error record."""
+        seed = episode_seed(self.settings.seed, item)
+        try:
+            env = self._env_for(item.scenario)
+        except Exception as error:  # noqa: BLE001 - a scenario that cannot be built is recorded, the run goes on
+            self._close_env()
+            return mark_failed(new_record(item, self.settings.method, seed), error), None
+        sampled = (item.scenario.slug, item.episode) in self.sampled
+        video = None
+        if sampled and self.videos:
+            video = VideoRecorder(self.settings.run_dir / "videos" / f"{item.scenario.slug}-ep{item.episode}.mp4",
+                                  fps=self.settings.output.video_fps)
+        record, trace = run_episode(env, self.policy, item, self.settings.method, seed=seed, keep_trace=sampled,
+                                    video=video)
+        if record["status"] != "ok":
+            self._close_env()  # the simulator may be in a broken state; rebuild it for the next episode
+        return record, trace
+
+    def close(self) -> None:
+        self._close_env()
+        self.policy.close()

@@ -17,11 +17,16 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from aegis_gym.errors import ConfigError
 from aegis_gym.pipeline.results import record_key
 from aegis_gym.pipeline.selection import EpisodeItem
 
 RESUME_CONFIG_FILE = "resume_config.json"
 FINGERPRINT_SECTIONS = ("env", "policy", "filter", "perception", "monitor", "variant", "seed")
+
+
+class ResumeConflictError(ConfigError):
+    """The run directory holds episodes of a different config; resuming would mix two experiments."""
 
 
 def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
@@ -56,8 +61,8 @@ def check_resume_config(run_dir: str | os.PathLike, current: dict[str, Any]) -> 
     """Store ``current`` in a new run directory, or check it equals the stored one.
 
     Raises:
-        ValueError: the run directory was filled with a different config; the message lists
-            the differing keys and how to start a fresh directory.
+        ResumeConflictError: the run directory was filled with a different config; the message
+            lists the differing keys and how to start a fresh directory.
     """
     path = Path(run_dir) / RESUME_CONFIG_FILE
     current = json.loads(json.dumps(current))  # tuples -> lists, as stored
@@ -70,7 +75,7 @@ def check_resume_config(run_dir: str | os.PathLike, current: dict[str, Any]) -> 
     differing = sorted(k for k in stored.keys() | current.keys() if stored.get(k, unset) != current.get(k, unset))
     if differing:
         changes = "; ".join(f"{k}: {stored.get(k, unset)!r} -> {current.get(k, unset)!r}" for k in differing)
-        raise ValueError(
+        raise ResumeConflictError(
             f"run directory {str(run_dir)!r} holds episodes of a different config ({changes}); "
             "resuming would mix them. Use another experiment_name (or hydra.run.dir / run_dir), "
             "or delete the directory to start over."

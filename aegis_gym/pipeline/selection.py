@@ -18,6 +18,8 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from aegis_gym.errors import ConfigError
+
 ALL = "all"
 
 
@@ -51,14 +53,14 @@ def load_callable(path: str) -> Callable[..., Any]:
         3.0
     """
     if not isinstance(path, str) or not path:
-        raise TypeError(f"expected a dotted path string, got {path!r}")
+        raise ConfigError(f"expected a dotted path string, got {path!r}")
     module_name, sep, attr = path.partition(":")
     if not sep:
         module_name, _, attr = path.rpartition(".")
     try:
         return getattr(importlib.import_module(module_name), attr)
     except (ImportError, AttributeError) as error:
-        raise ValueError(f"cannot import {path!r}: {error}") from error
+        raise ConfigError(f"cannot import {path!r}: {error}") from error
 
 
 def _as_list(value: Any) -> list[Any] | str:
@@ -68,7 +70,7 @@ def _as_list(value: Any) -> list[Any] | str:
         return [value]
     if isinstance(value, Iterable):
         return list(value)
-    raise TypeError(f"expected a list, a single value or 'all', got {type(value).__name__} {value!r}")
+    raise ConfigError(f"expected a list, a single value or 'all', got {type(value).__name__} {value!r}")
 
 
 def _choose(field: str, requested: Any, valid: Sequence[Any], cast: Callable[[Any], Any]) -> list[Any]:
@@ -83,11 +85,11 @@ def _choose(field: str, requested: Any, valid: Sequence[Any], cast: Callable[[An
             pass  # keep the raw value so the error below shows what the user typed
         if value not in valid:
             options = ", ".join(str(v) for v in valid)
-            raise ValueError(f"env.{field}: unknown value {value!r}; valid options: {options} (or 'all')")
+            raise ConfigError(f"env.{field}: unknown value {value!r}; valid options: {options} (or 'all')")
         if value not in picked:
             picked.append(value)
     if not picked:
-        raise ValueError(f"env.{field}: the selection is empty; give at least one value or 'all'")
+        raise ConfigError(f"env.{field}: the selection is empty; give at least one value or 'all'")
     return picked
 
 
@@ -101,7 +103,7 @@ def select_scenarios(
         suites, tasks, levels: a list, a single value or ``"all"`` each.
 
     Raises:
-        ValueError: an unknown suite/task/level (the message names the field and the valid
+        aegis_gym.errors.ConfigError: an unknown suite/task/level (the message names the field and the valid
             options), or a selection that matches no scenario.
 
     Example:
@@ -125,7 +127,7 @@ def select_scenarios(
         if Scenario(s, t, lv) in existing
     ]
     if not scenarios:
-        raise ValueError(
+        raise ConfigError(
             f"env: no scenario matches suites={picked_suites}, tasks={picked_tasks}, levels={picked_levels}"
         )
     return scenarios
@@ -139,7 +141,7 @@ def parse_episodes(spec: Any, n_available: int) -> list[int]:
         n_available: init states per scenario; every index must lie in ``[0, n_available)``.
 
     Raises:
-        ValueError: a malformed range, an index out of bounds, a bare integer (ambiguous between
+        aegis_gym.errors.ConfigError: a malformed range, an index out of bounds, a bare integer (ambiguous between
             "episode n" and "n episodes") or an empty selection.
 
     Example:
@@ -147,7 +149,7 @@ def parse_episodes(spec: Any, n_available: int) -> list[int]:
         ([0, 2, 4], [4, 1], 50)
     """
     if isinstance(spec, bool) or isinstance(spec, int):
-        raise ValueError(
+        raise ConfigError(
             f"env.episodes: got the integer {spec!r}; give a list like [{spec}], a range like '0:{spec}' or 'all'"
         )
     if isinstance(spec, str):
@@ -159,25 +161,25 @@ def parse_episodes(spec: Any, n_available: int) -> list[int]:
         except ValueError:
             bounds = []
         if len(parts) not in (2, 3) or len(bounds) != len(parts) or (len(bounds) == 3 and bounds[2] < 1):
-            raise ValueError(
+            raise ConfigError(
                 f"env.episodes: cannot parse {spec!r}; use a list [0, 1, 2], 'start:stop', 'start:stop:step' or 'all'"
             )
         start, stop = bounds[0], bounds[1]
         if not 0 <= start < stop <= n_available:
-            raise ValueError(f"env.episodes: range {spec!r} must satisfy 0 <= start < stop <= {n_available}")
+            raise ConfigError(f"env.episodes: range {spec!r} must satisfy 0 <= start < stop <= {n_available}")
         return list(range(*bounds))
     if not isinstance(spec, Iterable):
-        raise TypeError(f"env.episodes: expected a list, a range string or 'all', got {type(spec).__name__}")
+        raise ConfigError(f"env.episodes: expected a list, a range string or 'all', got {type(spec).__name__}")
     episodes: list[int] = []
     for value in spec:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"env.episodes: {value!r} is not an integer episode index")
+            raise ConfigError(f"env.episodes: {value!r} is not an integer episode index")
         if not 0 <= value < n_available:
-            raise ValueError(f"env.episodes: episode {value} out of range; valid: 0..{n_available - 1}")
+            raise ConfigError(f"env.episodes: episode {value} out of range; valid: 0..{n_available - 1}")
         if value not in episodes:
             episodes.append(value)
     if not episodes:
-        raise ValueError("env.episodes: the selection is empty")
+        raise ConfigError("env.episodes: the selection is empty")
     return episodes
 
 
