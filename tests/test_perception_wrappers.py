@@ -25,6 +25,11 @@ GROUNDING_TYPES = {
     "stage_counts": dict,
     "time_ms": float,
     "updated_at_step": int,
+    "obstacle_set": str,
+    "members": tuple,
+    "member_roles": tuple,
+    "member_points": tuple,
+    "carried": dict,
 }
 ELLIPSOID_SHAPES = {"ee_center": (3,), "ee_rotation": (3, 3), "ee_semi_axes": (3,)}
 
@@ -186,7 +191,7 @@ def test_fit_wrapper_without_grounding_says_what_to_add():
 
 
 class GroundingInfoOnly(gym.Wrapper):
-    """Writes an ``info["grounding"]`` but has no ``points``: not a grounding layer."""
+    """Writes an ``info["grounding"]`` but has no ``clouds``: not a grounding layer."""
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
@@ -194,9 +199,9 @@ class GroundingInfoOnly(gym.Wrapper):
         return obs, info
 
 
-def test_fit_wrapper_over_a_producer_without_points_says_what_to_add():
+def test_fit_wrapper_over_a_producer_without_clouds_says_what_to_add():
     env = EllipsoidFitWrapper(GroundingInfoOnly(FakeSceneEnv()))
-    message = r"reads the cleaned cloud with env.get_wrapper_attr\('points'\), which no wrapper inside it has"
+    message = r"reads the grounded clouds with env.get_wrapper_attr\('clouds'\), which no wrapper inside it has"
     with pytest.raises(RuntimeError, match=message):
         env.reset()
 

@@ -1,12 +1,15 @@
-"""Perception wrappers: which obstacle, where its points are, and the ellipsoids fitted to them.
+"""Perception wrappers: which obstacles, where their points are, and the ellipsoids fitted to them.
 
-- :class:`ObstacleGroundingWrapper` (DESIGN.md §1 steps 1–3): identify the critical obstacle,
-  ground it in the cameras' depth images, fuse and clean the cloud → ``info["grounding"]`` (the
-  cloud itself is the wrapper's ``points``: its size varies per scene, which vector envs cannot batch).
-- :class:`EllipsoidFitWrapper` (step 4): MVEE of that cloud plus the end-effector ellipsoid at the
-  current pose → ``info["ellipsoids"]`` (a fixed number of obstacle slots).
+- :class:`ObstacleGroundingWrapper` (docs/design.md, steps 1–3): identify the critical obstacle,
+  ground it (and, on request, what it stands on or every non-task object) in the cameras' depth
+  images, fuse and clean the clouds → ``info["grounding"]``; with ``carried_object=True`` it also
+  grounds what the gripper holds when a grasp closes. The clouds themselves are the wrapper's
+  ``points`` / ``clouds`` / ``carried``: their sizes vary per scene, which vector envs cannot batch.
+- :class:`EllipsoidFitWrapper` (step 4): MVEEs of those clouds (a fixed number of obstacle slots)
+  and the protected ellipsoids of the robot (gripper; carried object; arm links) at the current
+  pose → ``info["ellipsoids"]``.
 
-Both only translate between the Gymnasium API and :mod:`aegis_gym.perception` /
+Both only translate between the Gymnasium API and :mod:`aegis_gym.perception.pipeline` /
 :mod:`aegis_gym.geometry`; spaces and actions pass through untouched. Field types are listed in
 ``docs/info_contract.md``.
 """
@@ -15,14 +18,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 from aegis_gym.envs.scene import CameraFrame
-from aegis_gym.geometry import Ellipsoid, fit_mvee
-from aegis_gym.perception.clean import DEFAULT_EPS_SCALE, DEFAULT_KEEP_FRACTION, DEFAULT_MIN_POINTS, STAGES, clean_cloud
+from aegis_gym.geometry import Ellipsoid, fit_mvee, quat_to_matrix
+from aegis_gym.geometry.gripper import EE_OFFSET, EE_SEMI_AXES, TALL_OBJECT_SEMI_AXES
+from aegis_gym.perception.clean import DEFAULT_EPS_SCALE, DEFAULT_KEEP_FRACTION, DEFAULT_MIN_POINTS, STAGES
 from aegis_gym.perception.grounding import GroundingDinoDetector, segmentation_mask
 from aegis_gym.perception.identify import (
     VLMClient,
@@ -31,22 +36,34 @@ from aegis_gym.perception.identify import (
     oracle_obstacle,
     preferred_names_for_suite,
 )
-from aegis_gym.perception.pointcloud import masked_cloud
+from aegis_gym.perception.pipeline import (
+    CleanOptions,
+    GraspTracker,
+    GroundedCloud,
+    grasp_region_cloud,
+    ground_cloud,
+    read_only_points,
+    support_cloud,
+)
 from aegis_gym.wrappers._checks import require_count, require_info, require_positive, require_scene
 
 IDENTIFY_METHODS = ("oracle", "vlm")
 GROUND_METHODS = ("segmentation", "groundingdino")
 FALLBACKS = ("oracle", "none")
+OBSTACLE_SETS = ("identified", "with_support", "non_task")
 DEFAULT_CAMERAS = ("agentview", "backview")
 TALL_OBJECT_KEYWORDS = ("orange juice", "milk", "alphabet soup")
+PROTECTED_PARTS = ("gripper", "carried_object", "arm")
+ARM_LINKS = ("robot0_link4", "robot0_link5", "robot0_link6", "robot0_link7")
+"""The forearm and wrist links of robosuite's Panda (link7 has only visual meshes; they size its ellipsoid)."""
+GRASP_REGION = ((-0.12, 0.12), (-0.12, 0.12), (-0.06, 0.25))
+"""Where a held object can be, in the end-effector frame (m): z runs from the hand through the fingertips."""
+GRASP_LIFT_M = 0.03
+"""Rise of the gripper after a grasp before the depth-only path looks at the held object (clear of its support)."""
+CARRIED_ATTEMPTS = 3
 
 Identifier = Callable[[Any, Mapping[str, Any]], str]
 Grounder = Callable[[Any, CameraFrame, str], np.ndarray]
-
-
-def _read_only(array: np.ndarray) -> np.ndarray:
-    array.setflags(write=False)
-    return array
 
 
 def _method_name(method: str | Callable, valid: Sequence[str], argument: str) -> str:
@@ -57,14 +74,43 @@ def _method_name(method: str | Callable, valid: Sequence[str], argument: str) ->
     return method
 
 
+def _scene_method(scene: Any, method: str, feature: str) -> Callable:
+    """``scene.<method>``, or a TypeError naming the feature that needs it."""
+    bound = getattr(scene, method, None)
+    if not callable(bound):
+        raise TypeError(f"{feature} needs scene.{method}(), which {type(scene).__name__} does not have")
+    return bound
+
+
+@dataclass(frozen=True)
+class CarriedCapture:
+    """The held object's cloud and the frame it rides in, as captured when the grasp closed.
+
+    Attributes:
+        cloud: the object's world points at capture time.
+        frame: ``"ee"`` (the cloud is rigidly attached to the end effector) or the held object's
+            body name (oracle grounding: its own pose is tracked).
+        frame_position, frame_rotation: that frame's world pose at capture time.
+        step: policy step of the capture.
+    """
+
+    cloud: GroundedCloud
+    frame: str
+    frame_position: np.ndarray
+    frame_rotation: np.ndarray
+    step: int
+
+
 class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Identify, ground and clean the critical obstacle's point cloud; writes ``info["grounding"]``.
 
     Runs once after ``reset`` (the base env's reset already ran the wait steps) and, with
-    ``update_every = N > 0``, again after every N-th step (re-grounding the name identified at
+    ``update_every = N > 0``, again after every N-th step (re-grounding the names resolved at
     reset; identification runs once per episode). Every step carries the latest result; the
-    cleaned cloud is not in ``info`` (its (n, 3) shape varies per scene) but the read-only
-    :attr:`points`, reachable from outside the stack with ``env.get_wrapper_attr("points")``.
+    cleaned clouds are not in ``info`` (their shapes vary per scene) but read-only properties:
+    :attr:`points` (the identified obstacle), :attr:`clouds` (every member of the obstacle set)
+    and :attr:`carried` (the held object), reachable from outside the stack with
+    ``env.get_wrapper_attr(...)``.
 
     Identification (``identify``):
 
@@ -82,15 +128,31 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
       an oracle body is described by its category's phrase ("red milk carton").
     - a callable ``(scene, frame, name) -> (H, W) bool mask`` (frames carry RGB and segmentation).
 
-    The masked depth pixels are back-projected, fused and cleaned
-    (:func:`~aegis_gym.perception.clean.clean_cloud` with the scene's workspace bounds).
+    The obstacle set (``obstacle_set``):
+
+    - ``"identified"``: the identified obstacle only (the paper's layer).
+    - ``"with_support"``: also the object it stands on when that is not a task object
+      (SafeLIBERO's box pedestals): with segmentation grounding the body
+      ``scene.object_support(obstacle)``, otherwise the depth points under the obstacle's
+      footprint (:func:`~aegis_gym.perception.pipeline.support_cloud`).
+    - ``"non_task"``: every movable object inside the workspace that is neither a task object nor
+      what a task object stands on (segmentation grounding only: it needs body names).
+
+    The carried object (``carried_object=True``): a :class:`~aegis_gym.perception.pipeline.GraspTracker`
+    reads the gripper command and ``obs["robot0_gripper_qpos"]``; when a grasp closes on
+    something, segmentation grounding takes the held body from ``scene.held_object()`` and its
+    own geometry (``scene.object_points``), tracked with the body's pose; other grounders wait until
+    the gripper has risen ``GRASP_LIFT_M`` and take the depth points inside ``grasp_region`` (end-
+    effector frame) minus the gripper's own geometry (``scene.gripper_points()``), rigidly
+    attached to the end effector. Opening the gripper releases it.
 
     Failures inside an episode are data: a VLM that is down or answers nothing usable, a phrase
-    that matches no obstacle, a detector or custom callable that raises. With
-    ``fallback="oracle"`` the scenario's active obstacle is used instead, with ``"none"`` the
-    cloud stays empty (the CBF then has nothing to avoid). ``status`` is ``"empty"`` when no point
-    is left, ``"fallback"`` when points exist but a fallback was taken (including DBSCAN keeping
-    its input), ``"ok"`` otherwise; ``reason`` lists what happened.
+    that matches no obstacle, a detector or custom callable that raises, a grasp on nothing or on
+    too few points. With ``fallback="oracle"`` the scenario's active obstacle is used instead, with
+    ``"none"`` the cloud stays empty (the CBF then has nothing to avoid). ``status`` is ``"empty"``
+    when the identified obstacle has no point left, ``"fallback"`` when points exist but a
+    fallback was taken (including DBSCAN keeping its input), ``"ok"`` otherwise; ``reason`` lists
+    what happened.
 
     Args:
         env: an env whose ``unwrapped.scene`` implements the scene interface.
@@ -107,6 +169,9 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         identify_camera: camera whose RGB image the VLM sees.
         keep_fraction, voxel_size, eps_scale, min_points: cleaning options
             (:func:`~aegis_gym.perception.clean.clean_cloud`).
+        obstacle_set: ``"identified"``, ``"with_support"`` or ``"non_task"`` (see above).
+        carried_object: ground what the gripper holds (see above).
+        grasp_region: (3, 2) end-effector-frame box of the depth-only carried-object path.
 
     Example:
         >>> import gymnasium as gym, aegis_gym
@@ -134,6 +199,9 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         voxel_size: float | None = None,
         eps_scale: float = DEFAULT_EPS_SCALE,
         min_points: int = DEFAULT_MIN_POINTS,
+        obstacle_set: str = "identified",
+        carried_object: bool = False,
+        grasp_region: Sequence[Sequence[float]] = GRASP_REGION,
     ) -> None:
         require_scene(env, "ObstacleGroundingWrapper")
         identify_name = _method_name(identify, IDENTIFY_METHODS, "identify")
@@ -153,6 +221,23 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             require_positive("voxel_size (or None)", voxel_size)
         require_positive("eps_scale", eps_scale)
         require_count("min_points", min_points)
+        if obstacle_set not in OBSTACLE_SETS:
+            raise ValueError(f"obstacle_set must be one of {list(OBSTACLE_SETS)}, got {obstacle_set!r}")
+        if obstacle_set == "non_task" and ground_name != "segmentation":
+            raise ValueError("obstacle_set='non_task' needs ground='segmentation': it grounds objects by body name")
+        if not isinstance(carried_object, (bool, np.bool_)):
+            raise TypeError(f"carried_object must be a bool, got {carried_object!r}")
+        region = np.asarray(grasp_region, dtype=np.float64)
+        if region.shape != (3, 2) or not np.all(np.isfinite(region)) or np.any(region[:, 0] >= region[:, 1]):
+            raise ValueError(f"grasp_region must be 3 finite [min, max] rows with min < max, got {grasp_region!r}")
+        scene = env.unwrapped.scene
+        if obstacle_set != "identified":
+            _scene_method(scene, "object_support", f"obstacle_set={obstacle_set!r}")
+            _scene_method(scene, "task_objects", f"obstacle_set={obstacle_set!r}")
+        if carried_object:
+            needed = ("held_object", "object_points") if ground_name == "segmentation" else ("gripper_points",)
+            for method in needed:
+                _scene_method(scene, method, "carried_object=True")
         gym.utils.RecordConstructorArgs.__init__(
             self,
             identify=identify,
@@ -168,6 +253,9 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             voxel_size=voxel_size,
             eps_scale=eps_scale,
             min_points=min_points,
+            obstacle_set=obstacle_set,
+            carried_object=carried_object,
+            grasp_region=grasp_region,
         )
         gym.Wrapper.__init__(self, env)
         self.identify_method, self.ground_method = identify_name, ground_name
@@ -193,17 +281,28 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.update_every = int(update_every)
         self.fallback = fallback
         self.identify_camera = identify_camera
-        self.clean_options = {
-            "keep_fraction": float(keep_fraction),
-            "voxel_size": None if voxel_size is None else float(voxel_size),
-            "eps_scale": float(eps_scale),
-            "min_points": int(min_points),
-        }
+        self.obstacle_set = obstacle_set
+        self.carried_object = bool(carried_object)
+        self.grasp_region = region
+        self.clean_options = CleanOptions(
+            keep_fraction=float(keep_fraction),
+            voxel_size=None if voxel_size is None else float(voxel_size),
+            eps_scale=float(eps_scale),
+            min_points=int(min_points),
+        )
+        self._grasp = GraspTracker()
         self._steps = 0
         self._name = ""
+        self._targets: list[tuple[str, str]] = []
         self._identify_notes: tuple[str, ...] = ()
-        self._points = _read_only(np.zeros((0, 3)))
-        self._grounding = self._result("empty", "not run yet", dict.fromkeys(STAGES, 0), 0.0)
+        self._clouds: tuple[GroundedCloud, ...] = ()
+        self._notes: tuple[str, ...] = ("not run yet",)
+        self._time_ms = 0.0
+        self._updated_at = 0
+        self._carried: CarriedCapture | None = None
+        self._carried_state = self._carried_record("none", "", 0, -1, "")
+        self._lift_from: float | None = None
+        self._carried_attempts = 0
 
     @property
     def scene(self) -> Any:
@@ -211,12 +310,24 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     @property
     def points(self) -> np.ndarray:
-        """The latest cleaned obstacle cloud: (n, 3) float64, read-only, n = ``info["grounding"]["n_points"]``."""
-        return self._points
+        """The identified obstacle's latest cleaned cloud: (n, 3) float64, read-only, n = ``info["grounding"]["n_points"]``."""
+        return self._clouds[0].points if self._clouds else _EMPTY_POINTS
+
+    @property
+    def clouds(self) -> tuple[GroundedCloud, ...]:
+        """Every member of the obstacle set (the identified obstacle first), as of the latest update."""
+        return self._clouds
+
+    @property
+    def carried(self) -> CarriedCapture | None:
+        """The held object's capture, ``None`` while nothing is held (or it could not be grounded)."""
+        return self._carried
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         self._steps = 0
+        self._grasp.reset()
+        self._release()
         self._update(info, identify=True)
         info["grounding"] = self._info()
         return obs, info
@@ -226,9 +337,12 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._steps += 1
         if self.update_every and self._steps % self.update_every == 0:
             self._update(info, identify=False)
+        if self.carried_object:
+            self._track_grasp(float(np.asarray(action, dtype=np.float64).reshape(-1)[-1]), obs)
         info["grounding"] = self._info()
         return obs, reward, terminated, truncated, info
 
+    # ------------------------------------------------------------------ identification
     def _preferred(self, info: Mapping[str, Any]) -> list[str]:
         if isinstance(self.preferred_names, Mapping):
             return preferred_names_for_suite(self.preferred_names, info.get("suite"))
@@ -270,13 +384,7 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if self.ground_method == "segmentation":
             if name in obstacles:
                 return name
-            bounds = np.asarray(self.scene.workspace_bounds(), dtype=np.float64)
-            poses = self.scene.object_poses()
-            in_workspace = {
-                body: bool(np.all((poses[body][0] >= bounds[:, 0]) & (poses[body][0] <= bounds[:, 1])))
-                for body in obstacles
-                if body in poses
-            }
+            in_workspace = {body: self._in_workspace(body) for body in obstacles}
             body = match_obstacle(name, obstacles, in_workspace)
             if body is None:
                 notes.append(f"{name!r} matches no obstacle in the scene")
@@ -286,87 +394,193 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             return describe_obstacle(name)
         return name
 
+    def _in_workspace(self, body: str) -> bool:
+        bounds = np.asarray(self.scene.workspace_bounds(), dtype=np.float64)
+        pose = self.scene.object_poses().get(body)
+        return pose is not None and bool(np.all((pose[0] >= bounds[:, 0]) & (pose[0] <= bounds[:, 1])))
+
+    def _obstacle_targets(self, primary: str) -> list[tuple[str, str]]:
+        """(target, role) pairs of the obstacle set, the identified obstacle first."""
+        targets = [(primary, "obstacle")] if primary else []
+        if self.obstacle_set == "identified" or not primary:
+            return targets
+        scene = self.scene
+        task = set(scene.task_objects())
+        if self.obstacle_set == "with_support":
+            if self.ground_method != "segmentation":
+                return targets + [("", "support")]  # found geometrically under the obstacle's cloud
+            support = scene.object_support(primary)
+            return targets + ([(support, "support")] if support and support not in task else [])
+        task_supports = {scene.object_support(name) for name in task}
+        others = sorted(name for name in scene.object_poses()
+                        if name != primary and name not in task and name not in task_supports and self._in_workspace(name))
+        return targets + [(name, "non_task") for name in others]
+
+    # ------------------------------------------------------------------ grounding
+    def _frames(self, *, identify: bool) -> dict[str, CameraFrame]:
+        """This update's frames: RGB where the detector or the VLM looks, segmentation unless a detector grounds."""
+        segmentation = self.ground_method != "groundingdino"
+        frames = {}
+        for camera in self.cameras:
+            vlm_looks = identify and self._identify == "vlm" and camera == self.identify_camera
+            rgb = self.ground_method != "segmentation" or vlm_looks
+            frames[camera] = self.scene.camera_frame(camera, rgb=rgb, segmentation=segmentation)
+        return frames
+
     def _update(self, info: Mapping[str, Any], *, identify: bool) -> None:
         start = time.perf_counter()
-        needs_rgb = self.ground_method != "segmentation"
-        needs_segmentation = self.ground_method != "groundingdino"
-        frames: dict[str, CameraFrame] = {}
-        for camera in self.cameras:
-            rgb = needs_rgb or (identify and self._identify == "vlm" and camera == self.identify_camera)
-            frames[camera] = self.scene.camera_frame(camera, rgb=rgb, segmentation=needs_segmentation)
+        frames = self._frames(identify=identify)
         if identify:
             self._name, notes = self._identify_name(info, frames)
+            primary = self._target(self._name, info, notes)
             self._identify_notes = tuple(notes)
-        notes = list(self._identify_notes)
-        target = self._target(self._name, info, notes)
-        masks: dict[str, np.ndarray] = {}
-        if target:
-            for camera, frame in frames.items():
-                try:
-                    masks[camera] = self._ground(self.scene, frame, target)
-                except Exception as error:  # detector or user grounder failing is data, not a crash
-                    notes.append(f"ground failed on {camera}: {type(error).__name__}: {error}")
-        cloud = masked_cloud([frames[camera] for camera in masks], list(masks.values()))
-        cleaned = clean_cloud(cloud, self.scene.workspace_bounds(), **self.clean_options)
-        notes += cleaned.notes
-        counts = cleaned.stage_counts
-        if target and counts["raw"] == 0:
-            notes.append(f"no pixels of {target!r} in {', '.join(self.cameras)}")
-        elif counts["raw"] and counts["workspace"] == 0:
-            notes.append(f"all {counts['raw']} points fell outside the workspace bounds")
-        status = "empty" if len(cleaned.points) == 0 else ("fallback" if notes else "ok")
-        elapsed = (time.perf_counter() - start) * 1e3
-        self._points = _read_only(np.array(cleaned.points, dtype=np.float64).reshape(-1, 3))
-        self._grounding = self._result(status, "; ".join(notes), cleaned.stage_counts, elapsed)
+            self._targets = self._obstacle_targets(primary)
+        workspace = self.scene.workspace_bounds()
+        clouds: list[GroundedCloud] = []
+        for target, role in self._targets:
+            if role == "support" and not target:
+                clouds.append(support_cloud(frames, clouds[0].points, workspace, self.clean_options))
+            else:
+                clouds.append(ground_cloud(self.scene, frames, target, self._ground, workspace, self.clean_options,
+                                           role=role))
+        if not clouds:
+            clouds.append(GroundedCloud.empty(self._name, "obstacle", ""))
+        self._clouds = tuple(clouds)
+        self._notes = self._identify_notes + clouds[0].notes
+        self._time_ms = (time.perf_counter() - start) * 1e3
+        self._updated_at = self._steps
 
-    def _result(self, status: str, reason: str, stage_counts: dict[str, int], time_ms: float) -> dict[str, Any]:
+    # ------------------------------------------------------------------ carried object
+    def _release(self) -> None:
+        self._carried = None
+        self._lift_from = None
+        self._carried_attempts = 0
+        self._carried_state = self._carried_record("none", "", 0, -1, "")
+
+    def _carried_record(self, status: str, name: str, n_points: int, since: int, reason: str) -> dict[str, Any]:
+        return {"status": status, "name": name, "n_points": int(n_points), "since_step": int(since), "reason": reason}
+
+    def _track_grasp(self, command: float, obs: Mapping[str, Any]) -> None:
+        event = self._grasp.update(command, np.asarray(obs["robot0_gripper_qpos"], dtype=np.float64))
+        if event == "released":
+            self._release()
+            return
+        scene = self.scene
+        if event == "grasped":
+            if self.ground_method == "segmentation":
+                self._capture_held_body()
+                return
+            self._lift_from = float(scene.ee_pose()[0][2])
+        if self._lift_from is not None and scene.ee_pose()[0][2] >= self._lift_from + GRASP_LIFT_M:
+            self._capture_grasp_region()
+
+    def _capture_held_body(self) -> None:
+        scene = self.scene
+        name = str(scene.held_object() or "")
+        if not name:
+            self._carried_state = self._carried_record("no_object", "", 0, self._steps,
+                                                       "the gripper closed on something that is not a known object")
+            return
+        position, quat = scene.object_poses()[name]
+        cloud = GroundedCloud(name, "carried", read_only_points(scene.object_points(name)), "ok")
+        self._set_carried(CarriedCapture(cloud, name, np.asarray(position, float), quat_to_matrix(quat), self._steps))
+
+    def _capture_grasp_region(self) -> None:
+        scene = self.scene
+        position, quat = scene.ee_pose()
+        rotation = quat_to_matrix(quat)
+        frames = {camera: scene.camera_frame(camera) for camera in self.cameras}
+        cloud = grasp_region_cloud(frames, position, rotation, self.grasp_region, scene.gripper_points(),
+                                   scene.workspace_bounds(), self.clean_options)
+        self._carried_attempts += 1
+        if len(cloud.points) >= self.clean_options.min_points:
+            self._lift_from = None
+            self._set_carried(CarriedCapture(cloud, "ee", np.asarray(position, float), rotation, self._steps))
+            return
+        reason = "; ".join(cloud.notes) or f"{len(cloud.points)} points in the grasp region"
+        self._carried_state = self._carried_record("too_few_points", "", len(cloud.points), self._steps, reason)
+        if self._carried_attempts >= CARRIED_ATTEMPTS:
+            self._lift_from = None  # give up until the next grasp
+
+    def _set_carried(self, capture: CarriedCapture) -> None:
+        self._carried = capture
+        status = "held" if len(capture.cloud.points) >= self.clean_options.min_points else "too_few_points"
+        reason = "" if status == "held" else f"only {len(capture.cloud.points)} points"
+        name = capture.frame if capture.frame != "ee" else ""
+        self._carried_state = self._carried_record(status, name, len(capture.cloud.points), capture.step, reason)
+        if status != "held":
+            self._carried = None
+
+    # ------------------------------------------------------------------ info
+    def _info(self) -> dict[str, Any]:
+        primary = self._clouds[0] if self._clouds else GroundedCloud.empty(self._name, "obstacle", "")
+        notes = self._notes
+        status = "empty" if len(primary.points) == 0 else ("fallback" if notes else "ok")
         return {
             "status": status,
-            "reason": reason,
+            "reason": "; ".join(notes),
             "obstacle_name": self._name,
             "identify": self.identify_method,
             "ground": self.ground_method,
-            "n_points": int(len(self._points)),
-            "stage_counts": {k: int(v) for k, v in stage_counts.items()},
-            "time_ms": float(time_ms),
-            "updated_at_step": int(self._steps),
+            "n_points": int(len(primary.points)),
+            "stage_counts": {stage: int(primary.stage_counts.get(stage, 0)) for stage in STAGES},
+            "time_ms": float(self._time_ms),
+            "updated_at_step": int(self._updated_at),
+            "obstacle_set": self.obstacle_set,
+            "members": tuple(cloud.name for cloud in self._clouds),
+            "member_roles": tuple(cloud.role for cloud in self._clouds),
+            "member_points": tuple(int(len(cloud.points)) for cloud in self._clouds),
+            "carried": dict(self._carried_state),
         }
 
-    def _info(self) -> dict[str, Any]:
-        info = dict(self._grounding)
-        info["stage_counts"] = dict(self._grounding["stage_counts"])
-        return info
+
+_EMPTY_POINTS = read_only_points(np.zeros((0, 3)))
 
 
 class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """Fit the obstacle ellipsoid to the grounded cloud and attach the end-effector ellipsoid.
+    """Fit the obstacle ellipsoids to the grounded clouds and pose the robot's protected ellipsoids.
 
-    Writes ``info["ellipsoids"]`` on reset and every step: the MVEE of the cloud of the
-    :class:`ObstacleGroundingWrapper` inside (read with ``env.get_wrapper_attr("points")``) and the
-    end-effector ellipsoid at the current ``scene.ee_pose()``: centre ``p + R·ee_offset``, rotation
-    ``R``, semi-axes ``ee_semi_axes`` — or ``tall_object_semi_axes`` when the instruction mentions
-    one of ``tall_object_keywords`` (the grasped object hangs below the gripper). The MVEE is
-    refitted only when the grounding's ``updated_at_step`` changes, so a step costs one pose read.
+    Writes ``info["ellipsoids"]`` on reset and every step:
 
-    The obstacle arrays have ``max_obstacles`` slots whatever the scene (``center``
-    (max_obstacles, 3), ``rotation`` (max_obstacles, 3, 3), ``semi_axes`` (max_obstacles, 3)), so
-    they batch in vector envs: the first ``count`` rows are the fitted ellipsoids, the other rows
-    are NaN. The grounding identifies one obstacle, so ``count`` is 1, or 0 when fewer than
-    ``min_points`` points were grounded. Every info carries fresh copies.
+    - **Obstacles**: the MVEE of each cloud of the :class:`ObstacleGroundingWrapper` inside (its
+      ``clouds``: the identified obstacle first, then its support or the other non-task objects),
+      in ``max_obstacles`` slots whatever the scene (``center`` (M, 3), ``rotation`` (M, 3, 3),
+      ``semi_axes`` (M, 3), ``names``, ``roles``): the first ``count`` rows are the fitted
+      ellipsoids (clouds with fewer than ``min_points`` points get none), the other rows NaN. The
+      MVEEs are refitted only when the grounding's ``updated_at_step`` changes.
+    - **Protected ellipsoids** (``protect``), in a fixed slot order: ``"gripper"`` (semi-axes
+      ``ee_semi_axes`` centred at ``p + R·ee_offset`` of ``scene.ee_pose()``; ``tall_object_semi_axes``
+      when the instruction mentions one of ``tall_object_keywords`` and the carried object is not
+      protected separately), ``"carried_object"`` (the MVEE of the grounding's held-object capture,
+      fitted once per grasp in the frame it rides in and posed with that frame; inactive while
+      nothing is held) and ``"arm"`` (one slot per link of ``arm_links``: the MVEE of the link's
+      collision geometry in its own frame, fitted once per env, posed with ``scene.link_poses``).
+      ``protected_twist`` names where each slot's motion comes from: ``"ee"`` (the gripper and the
+      carried object ride on the end effector) or the link body (the CBF then maps the commanded
+      end-effector twist through that link's Jacobian).
+
+    Every info carries fresh copies. The gripper fields ``ee_center``, ``ee_rotation`` and
+    ``ee_semi_axes`` repeat the first protected slot.
 
     Args:
         env: an env whose info carries ``"grounding"`` (wrap an :class:`ObstacleGroundingWrapper`).
         ee_semi_axes: end-effector ellipsoid semi-axes in the end-effector frame (m).
         ee_offset: its centre in the end-effector frame (m).
-        tall_object_semi_axes: semi-axes used for tall grasped objects.
+        tall_object_semi_axes: semi-axes used for tall grasped objects (gripper-only protection).
         tall_object_keywords: instruction phrases that select ``tall_object_semi_axes``.
         min_points: fewest grounded points that get an ellipsoid.
         min_semi_axis: smallest obstacle semi-axis (flat or thin clouds), see ``fit_mvee``.
         max_obstacles: number of obstacle slots in ``info["ellipsoids"]`` (int ≥ 1).
+        protect: which parts of the robot are protected: any of ``"gripper"``,
+            ``"carried_object"``, ``"arm"``.
+        arm_links: link bodies protected by ``"arm"``.
 
     Raises:
+        ValueError: bad sizes, an unknown ``protect`` entry; at reset, more grounded obstacles
+            than ``max_obstacles``, or a robot without ``arm_links`` (the message lists its bodies).
+        TypeError: a protected part needs a scene method the scene does not have.
         RuntimeError: on reset/step when the inner env's info has no ``"grounding"`` or no inner
-            wrapper has ``points``.
+            wrapper has ``clouds``.
 
     Example:
         >>> import gymnasium as gym, aegis_gym
@@ -376,18 +590,22 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         (1, [0.06, 0.12, 0.11])
         >>> info["ellipsoids"]["center"].shape, bool(np.isnan(info["ellipsoids"]["center"][1]).all())
         ((2, 3), True)
+        >>> info["ellipsoids"]["protected_names"], info["ellipsoids"]["protected_twist"]
+        (('gripper',), ('ee',))
     """
 
     def __init__(
         self,
         env: gym.Env,
-        ee_semi_axes: Sequence[float] = (0.06, 0.12, 0.11),
-        ee_offset: Sequence[float] = (0.0, 0.0, -0.08),
-        tall_object_semi_axes: Sequence[float] = (0.06, 0.12, 0.2),
+        ee_semi_axes: Sequence[float] = EE_SEMI_AXES,
+        ee_offset: Sequence[float] = EE_OFFSET,
+        tall_object_semi_axes: Sequence[float] = TALL_OBJECT_SEMI_AXES,
         tall_object_keywords: Sequence[str] = TALL_OBJECT_KEYWORDS,
         min_points: int = 10,
         min_semi_axis: float = 0.005,
         max_obstacles: int = 1,
+        protect: Sequence[str] = ("gripper",),
+        arm_links: Sequence[str] = ARM_LINKS,
     ) -> None:
         require_scene(env, "EllipsoidFitWrapper")
         semi_axes = {}
@@ -405,6 +623,16 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         require_count("min_points", min_points)
         require_positive("min_semi_axis", min_semi_axis)
         require_count("max_obstacles", max_obstacles)
+        protect = (protect,) if isinstance(protect, str) else tuple(protect)
+        unknown = [part for part in protect if part not in PROTECTED_PARTS]
+        if not protect or unknown or len(set(protect)) != len(protect):
+            raise ValueError(f"protect must be distinct entries of {list(PROTECTED_PARTS)}, got {list(protect)}")
+        links = (arm_links,) if isinstance(arm_links, str) else tuple(arm_links)
+        if "arm" in protect:
+            if not links or not all(isinstance(link, str) and link for link in links):
+                raise ValueError(f"arm_links must be non-empty body names, got {arm_links!r}")
+            for method in ("link_points", "link_poses"):
+                _scene_method(env.unwrapped.scene, method, "protect=('arm', ...)")
         gym.utils.RecordConstructorArgs.__init__(
             self,
             ee_semi_axes=ee_semi_axes,
@@ -414,6 +642,8 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             min_points=min_points,
             min_semi_axis=min_semi_axis,
             max_obstacles=max_obstacles,
+            protect=protect,
+            arm_links=links,
         )
         gym.Wrapper.__init__(self, env)
         self.ee_semi_axes = semi_axes["ee_semi_axes"]
@@ -423,17 +653,37 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.min_points = int(min_points)
         self.min_semi_axis = float(min_semi_axis)
         self.max_obstacles = int(max_obstacles)
+        self.protect = protect
+        self.arm_links = links if "arm" in protect else ()
+        names: list[str] = []
+        twists: list[str] = []
+        for part in protect:
+            if part == "arm":
+                names += list(self.arm_links)
+                twists += list(self.arm_links)
+            else:
+                names.append(part)
+                twists.append("ee")
+        self.protected_names, self.protected_twist = tuple(names), tuple(twists)
         self._episode_semi_axes = self.ee_semi_axes
         self._fitted_at: int | None = None
-        self._count, self._obstacles = self._slots([])
+        self._obstacles: list[tuple[str, str, Ellipsoid]] = []
+        self._link_shapes: list[Ellipsoid] | None = None  # in each link's own frame, fitted once
+        self._carried_source: CarriedCapture | None = None
+        self._carried_shape: Ellipsoid | None = None  # in the frame it rides in
         self._fit_ms = 0.0
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         instruction = str(info.get("instruction", "")).lower()
-        tall = any(keyword in instruction for keyword in self.tall_object_keywords)
+        tall = any(keyword in instruction for keyword in self.tall_object_keywords) and "carried_object" not in self.protect
         self._episode_semi_axes = self.tall_object_semi_axes if tall else self.ee_semi_axes
         self._fitted_at = None
+        self._carried_source = self._carried_shape = None
+        if self.arm_links and self._link_shapes is None:
+            scene = self.env.unwrapped.scene
+            self._link_shapes = [fit_mvee(np.asarray(scene.link_points(link), dtype=np.float64), min_semi_axis=self.min_semi_axis)
+                                 for link in self.arm_links]
         self._write(info)
         return obs, info
 
@@ -442,43 +692,101 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._write(info)
         return obs, reward, terminated, truncated, info
 
-    def _slots(self, ellipsoids: list[Ellipsoid]) -> tuple[int, dict[str, np.ndarray]]:
-        """The count and the (max_obstacles, ...) arrays: the ellipsoids first, NaN rows after."""
-        arrays = {
-            "center": np.full((self.max_obstacles, 3), np.nan),
-            "rotation": np.full((self.max_obstacles, 3, 3), np.nan),
-            "semi_axes": np.full((self.max_obstacles, 3), np.nan),
-        }
-        for row, ellipsoid in enumerate(ellipsoids):
-            for key, array in arrays.items():
-                array[row] = getattr(ellipsoid, key)
-        return len(ellipsoids), arrays
-
-    def _cloud(self) -> np.ndarray:
+    def _grounding_attr(self, name: str) -> Any:
         try:
-            return np.asarray(self.env.get_wrapper_attr("points"), dtype=np.float64)
+            return self.env.get_wrapper_attr(name)
         except AttributeError as error:
             raise RuntimeError(
-                "EllipsoidFitWrapper reads the cleaned cloud with env.get_wrapper_attr('points'), which no wrapper "
+                f"EllipsoidFitWrapper reads the grounded clouds with env.get_wrapper_attr({name!r}), which no wrapper "
                 "inside it has: put ObstacleGroundingWrapper inside EllipsoidFitWrapper"
             ) from error
+
+    def _refit_obstacles(self) -> None:
+        start = time.perf_counter()
+        clouds = self._grounding_attr("clouds")
+        fitted = [(cloud.name, cloud.role, fit_mvee(cloud.points, min_semi_axis=self.min_semi_axis))
+                  for cloud in clouds if len(cloud.points) >= self.min_points]
+        if len(fitted) > self.max_obstacles:
+            raise ValueError(
+                f"the grounding found {len(fitted)} obstacles ({', '.join(name for name, _, _ in fitted)}) but "
+                f"EllipsoidFitWrapper has max_obstacles={self.max_obstacles} slots: raise max_obstacles"
+            )
+        self._obstacles = fitted
+        self._fit_ms = (time.perf_counter() - start) * 1e3
+
+    def _carried_world(self, scene: Any) -> Ellipsoid | None:
+        """The carried object's ellipsoid now (fitted once per capture in its frame), or None."""
+        capture = self._grounding_attr("carried")
+        if capture is None:
+            self._carried_source = self._carried_shape = None
+            return None
+        if capture is not self._carried_source:
+            world = fit_mvee(capture.cloud.points, min_semi_axis=self.min_semi_axis)
+            rotation = capture.frame_rotation
+            self._carried_shape = Ellipsoid(rotation.T @ (world.center - capture.frame_position), rotation.T @ world.rotation,
+                                            world.semi_axes)
+            self._carried_source = capture
+        if capture.frame == "ee":
+            position, quat = scene.ee_pose()
+        else:
+            position, quat = scene.object_poses()[capture.frame]
+        return _posed(self._carried_shape, np.asarray(position, dtype=np.float64), quat_to_matrix(quat))
+
+    def _protected(self, scene: Any, ee: Ellipsoid) -> list[Ellipsoid | None]:
+        ellipsoids: list[Ellipsoid | None] = []
+        for part in self.protect:
+            if part == "gripper":
+                ellipsoids.append(ee)
+            elif part == "carried_object":
+                ellipsoids.append(self._carried_world(scene))
+            else:
+                positions, rotations = scene.link_poses(self.arm_links)
+                ellipsoids += [_posed(shape, position, rotation)
+                               for shape, position, rotation in zip(self._link_shapes, positions, rotations)]
+        return ellipsoids
 
     def _write(self, info: dict[str, Any]) -> None:
         grounding = require_info(info, "grounding", "EllipsoidFitWrapper", "ObstacleGroundingWrapper")
         if grounding["updated_at_step"] != self._fitted_at:
-            start = time.perf_counter()
-            points = self._cloud()
-            fitted = [fit_mvee(points, min_semi_axis=self.min_semi_axis)] if len(points) >= self.min_points else []
-            self._count, self._obstacles = self._slots(fitted)
-            self._fit_ms = (time.perf_counter() - start) * 1e3
+            self._refit_obstacles()
             self._fitted_at = grounding["updated_at_step"]
-        position, quat = self.env.unwrapped.scene.ee_pose()
+        scene = self.env.unwrapped.scene
+        position, quat = scene.ee_pose()
         ee = Ellipsoid.attached(position, quat, self._episode_semi_axes, self.ee_offset)
+        obstacles = _slots([e for _, _, e in self._obstacles], self.max_obstacles)
+        protected = self._protected(scene, ee)
+        names = [name for name, _, _ in self._obstacles] + [""] * (self.max_obstacles - len(self._obstacles))
+        roles = [role for _, role, _ in self._obstacles] + [""] * (self.max_obstacles - len(self._obstacles))
         info["ellipsoids"] = {
-            "count": self._count,
-            **{key: array.copy() for key, array in self._obstacles.items()},
+            "count": len(self._obstacles),
+            **obstacles,
+            "names": tuple(names),
+            "roles": tuple(roles),
             "ee_center": ee.center.copy(),
             "ee_rotation": ee.rotation.copy(),
             "ee_semi_axes": ee.semi_axes.copy(),
+            "protected_names": self.protected_names,
+            "protected_twist": self.protected_twist,
+            "protected_active": np.array([e is not None for e in protected]),
+            **{f"protected_{key}": value for key, value in _slots(protected, len(protected)).items()},
             "fit_ms": float(self._fit_ms),
         }
+
+
+def _posed(shape: Ellipsoid, position: np.ndarray, rotation: np.ndarray) -> Ellipsoid:
+    """An ellipsoid given in a frame, moved to that frame's world pose."""
+    return Ellipsoid(position + rotation @ shape.center, rotation @ shape.rotation, shape.semi_axes)
+
+
+def _slots(ellipsoids: Sequence[Ellipsoid | None], count: int) -> dict[str, np.ndarray]:
+    """(count, ...) arrays of centres, rotations and semi-axes; NaN rows for missing ellipsoids."""
+    arrays = {
+        "center": np.full((count, 3), np.nan),
+        "rotation": np.full((count, 3, 3), np.nan),
+        "semi_axes": np.full((count, 3), np.nan),
+    }
+    for row, ellipsoid in enumerate(ellipsoids):
+        if ellipsoid is not None:
+            for key, array in arrays.items():
+                array[row] = getattr(ellipsoid, key)
+    return arrays

@@ -1,0 +1,287 @@
+"""Robot-side geometry and kinematics on a MuJoCo model: what whole-robot protection reads.
+
+Pure functions and small classes over ``mujoco.MjModel`` / ``mujoco.MjData`` (no robosuite, no
+LIBERO), used by :class:`aegis_gym.envs.safelibero.SafeLiberoScene`:
+
+- :func:`geom_points` / :func:`body_points`: the points that bound a geom's or a body's shape
+  (mesh vertices; box corners; points on spheres, capsules, cylinders), in the body frame or in the
+  world frame. They size the arm-link ellipsoids (MVEE of a link's collision geometry) and the
+  carried object's ellipsoid (oracle grounding: the held object's own geometry).
+- :class:`ArmKinematics`: per protected link, the world pose and the 6×6 map from the commanded
+  end-effector twist to the link's twist under operational-space control, plus the drift of the
+  posture null space (docs/design.md, "Whole-robot protection").
+- :func:`held_object`: which object the gripper holds (both fingers touch it).
+
+The twist map. OSC_POSE realises an end-effector twist ξ = [v; ω] (world frame, about the EE
+site) through joint velocities q̇ = J⁺ξ + N q̇, with the dynamically consistent inverse
+J⁺ = M⁻¹Jᵀ(J M⁻¹ Jᵀ)⁻¹ (M: the arm's joint-space inertia, as the controller uses it; J: the EE
+site's 6×n Jacobian) and N = I − J⁺J. A link L with body Jacobian J_L (linear velocity of the
+body origin and angular velocity, world frame) then moves with
+
+    [v_L; ω_L] = T_L ξ + d_L,   T_L = J_L J⁺,   d_L = J_L N q̇.
+
+Given the measured q̇ and ξ = J q̇, this is exact (J_L q̇); as a model of how the *command* moves
+the link it is exact up to how the posture null-space motion d_L evolves.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+__all__ = ["ArmKinematics", "LinkKinematics", "body_points", "geom_points", "held_object"]
+
+_ROUND_SAMPLES = 12
+"""Points per circle used to bound round primitives (spheres, capsules, cylinders, ellipsoids)."""
+
+
+def _circle(radius: float, count: int = _ROUND_SAMPLES) -> np.ndarray:
+    angles = np.linspace(0.0, 2.0 * np.pi, count, endpoint=False)
+    return np.stack([radius * np.cos(angles), radius * np.sin(angles)], axis=1)
+
+
+def _primitive_points(geom_type: int, size: np.ndarray) -> np.ndarray:
+    """Points on a primitive's surface, in the geom frame (their hull approximates the shape)."""
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+    kind = mujoco.mjtGeom
+    if geom_type == kind.mjGEOM_BOX:
+        return signs * size[:3]
+    if geom_type in (kind.mjGEOM_SPHERE, kind.mjGEOM_ELLIPSOID):
+        radii = np.full(3, size[0]) if geom_type == kind.mjGEOM_SPHERE else size[:3]
+        points = [np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])]
+        for polar in np.linspace(0.0, np.pi, 7)[1:-1]:
+            ring = _circle(np.sin(polar))
+            points.append(np.column_stack([ring, np.full(len(ring), np.cos(polar))]))
+        return np.concatenate(points) * radii
+    if geom_type in (kind.mjGEOM_CAPSULE, kind.mjGEOM_CYLINDER):
+        radius, half = float(size[0]), float(size[1])
+        ring = _circle(radius)
+        caps = [np.column_stack([ring, np.full(len(ring), z)]) for z in (-half, half)]
+        if geom_type == kind.mjGEOM_CAPSULE:
+            caps.append(np.array([[0.0, 0.0, half + radius], [0.0, 0.0, -half - radius]]))
+            for z in (-half, half):
+                small = _circle(radius * np.sqrt(0.5))
+                caps.append(np.column_stack([small, np.full(len(small), z + np.sign(z) * radius * np.sqrt(0.5))]))
+        return np.concatenate(caps)
+    raise ValueError(f"geom type {geom_type} has no bounded shape (planes, heightfields, SDFs are not supported)")
+
+
+def geom_points(model: mujoco.MjModel, geom: int) -> np.ndarray:
+    """(n, 3) points bounding geom ``geom``'s shape, in the frame of the body it belongs to.
+
+    Meshes give their vertices; primitives give points on their surface (box corners, rings on
+    round shapes), so the points' convex hull is (or tightly approximates) the geom.
+    """
+    geom_type = int(model.geom_type[geom])
+    if geom_type == mujoco.mjtGeom.mjGEOM_MESH:
+        mesh = int(model.geom_dataid[geom])
+        start, count = int(model.mesh_vertadr[mesh]), int(model.mesh_vertnum[mesh])
+        local = np.asarray(model.mesh_vert[start:start + count], dtype=np.float64)
+    else:
+        local = _primitive_points(geom_type, np.asarray(model.geom_size[geom], dtype=np.float64))
+    rotation = np.empty(9)
+    mujoco.mju_quat2Mat(rotation, np.asarray(model.geom_quat[geom], dtype=np.float64))
+    return local @ rotation.reshape(3, 3).T + np.asarray(model.geom_pos[geom], dtype=np.float64)
+
+
+def _collides(model: mujoco.MjModel, geoms: np.ndarray) -> np.ndarray:
+    return (np.asarray(model.geom_contype)[geoms] | np.asarray(model.geom_conaffinity)[geoms]) != 0
+
+
+def body_points(
+    model: mujoco.MjModel, data: mujoco.MjData | None, body: int, *, collision: bool = True, subtree: bool = False
+) -> np.ndarray:
+    """(n, 3) points bounding a body's geoms: in the body frame, or in the world frame with ``data``.
+
+    Args:
+        model: the compiled model.
+        data: ``None`` for body-frame points; otherwise the state whose ``geom_xpos``/``geom_xmat``
+            pose the points in the world (then ``subtree`` may include child bodies).
+        body: body id.
+        collision: use the geoms that collide (contype or conaffinity set); when the body has none
+            (robosuite's Panda ``link7`` has only visual meshes), its other geoms are used instead.
+        subtree: also the geoms of every descendant body (world frame only).
+
+    Returns:
+        The points; (0, 3) when the body has no geom with a bounded shape.
+    """
+    if subtree and data is None:
+        raise ValueError("subtree=True needs data: child bodies only share a frame in the world")
+    bodies = [body]
+    if subtree:
+        parents = np.asarray(model.body_parentid)
+        bodies = [b for b in range(model.nbody) if _is_in_subtree(parents, b, body)]
+    geoms = np.flatnonzero(np.isin(np.asarray(model.geom_bodyid), bodies))
+    if collision and len(geoms):
+        colliding = geoms[_collides(model, geoms)]
+        geoms = colliding if len(colliding) else geoms
+    points = []
+    for geom in geoms:
+        try:
+            local = geom_points(model, int(geom))
+        except ValueError:
+            continue
+        if data is None:
+            points.append(local)
+            continue
+        # geom_points is in the body frame; pose it through the geom's own world frame instead.
+        rotation = np.empty(9)
+        mujoco.mju_quat2Mat(rotation, np.asarray(model.geom_quat[geom], dtype=np.float64))
+        in_geom = (local - np.asarray(model.geom_pos[geom])) @ rotation.reshape(3, 3)
+        points.append(in_geom @ np.asarray(data.geom_xmat[geom]).reshape(3, 3).T + np.asarray(data.geom_xpos[geom]))
+    return np.concatenate(points) if points else np.zeros((0, 3))
+
+
+def _is_in_subtree(parents: np.ndarray, body: int, root: int) -> bool:
+    while True:
+        if body == root:
+            return True
+        if body == 0:
+            return False
+        body = int(parents[body])
+
+
+@dataclass(frozen=True)
+class LinkKinematics:
+    """Pose and twist model of the protected links at one state (world frame).
+
+    Attributes:
+        names: link body names, in the order of the arrays.
+        positions: (n, 3) body-frame origins.
+        rotations: (n, 3, 3) body rotations (columns: body axes in the world).
+        twist_maps: (n, 6, 6) T_L: [v_L; ω_L] of the body origin per commanded EE twist [v; ω].
+        drift: (n, 6) d_L, the links' twist from the posture null-space motion (not the action).
+    """
+
+    names: tuple[str, ...]
+    positions: np.ndarray
+    rotations: np.ndarray
+    twist_maps: np.ndarray
+    drift: np.ndarray
+
+
+class ArmKinematics:
+    """Twist maps T_L = J_L J⁺ of chosen arm links (see the module docstring for the maths).
+
+    Args:
+        model, data: the simulator's model and data (read at every :meth:`compute`).
+        ee_site: name of the end-effector site the controller tracks.
+        arm_joints: names of the arm's joints, in the controller's order (their dofs are the
+            columns of every Jacobian and the rows of M).
+        links: names of the link bodies to report.
+
+    Raises:
+        ValueError: a link, joint or the site is not in the model; the message lists what the
+            robot has.
+
+    Example:
+        >>> import mujoco
+        >>> xml = '''<mujoco><worldbody><body name="l1"><joint name="j1" type="hinge" axis="0 0 1"/>
+        ...   <geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.03"/><body name="l2" pos="0.3 0 0">
+        ...   <joint name="j2" type="hinge" axis="0 0 1"/><geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.03"/>
+        ...   <site name="tip" pos="0.3 0 0"/></body></body></worldbody></mujoco>'''
+        >>> model = mujoco.MjModel.from_xml_string(xml); data = mujoco.MjData(model)
+        >>> data.qpos[:] = [0.3, 0.5]; mujoco.mj_forward(model, data)
+        >>> kinematics = ArmKinematics(model, data, "tip", ["j1", "j2"], ["l2"]).compute()
+        >>> kinematics.twist_maps.shape, kinematics.drift.shape
+        ((1, 6, 6), (1, 6))
+    """
+
+    def __init__(
+        self, model: mujoco.MjModel, data: mujoco.MjData, ee_site: str, arm_joints: Sequence[str], links: Sequence[str]
+    ) -> None:
+        self.model, self.data = model, data
+        self.site = _named_id(model, mujoco.mjtObj.mjOBJ_SITE, ee_site, "site")
+        joints = [_named_id(model, mujoco.mjtObj.mjOBJ_JOINT, name, "joint") for name in arm_joints]
+        self.dofs = np.array([int(model.jnt_dofadr[joint]) for joint in joints], dtype=np.int64)
+        self.names = tuple(links)
+        self.bodies = [_named_id(model, mujoco.mjtObj.mjOBJ_BODY, name, "body") for name in self.names]
+        self._jacp = np.zeros((3, model.nv))
+        self._jacr = np.zeros((3, model.nv))
+        self._full_mass = np.zeros((model.nv, model.nv))
+        self._mass_rows, self._mass_cols = np.ix_(self.dofs, self.dofs)
+
+    def _jacobian(self, body: int | None) -> np.ndarray:
+        if body is None:
+            mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, self.site)
+        else:
+            mujoco.mj_jacBody(self.model, self.data, self._jacp, self._jacr, body)
+        return np.concatenate([self._jacp[:, self.dofs], self._jacr[:, self.dofs]])
+
+    def poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 3) positions and (n, 3, 3) rotations of the links (cheap: no Jacobian)."""
+        data = self.data
+        return (np.array(data.xpos[self.bodies], dtype=np.float64).reshape(-1, 3),
+                np.array(data.xmat[self.bodies], dtype=np.float64).reshape(-1, 3, 3))
+
+    def compute(self) -> LinkKinematics:
+        """The links' poses, twist maps and drift at the current ``data``."""
+        jacobian = self._jacobian(None)
+        mujoco.mj_fullM(self.model, self._full_mass, self.data.qM)
+        mass = self._full_mass[self._mass_rows, self._mass_cols]
+        inverse_mass_jt = np.linalg.solve(mass, jacobian.T)  # M⁻¹Jᵀ, (n, 6)
+        operational = jacobian @ inverse_mass_jt  # J M⁻¹ Jᵀ (6, 6), symmetric
+        count = len(self.bodies)
+        link_jacobians = np.empty((count, 6, len(self.dofs)))
+        for row, body in enumerate(self.bodies):
+            link_jacobians[row] = self._jacobian(body)
+        # T_L = J_L M⁻¹Jᵀ (J M⁻¹ Jᵀ)⁻¹ for all links at once: solve with the symmetric operational matrix.
+        stacked = (link_jacobians @ inverse_mass_jt).reshape(6 * count, 6)
+        twist_maps = np.linalg.solve(operational, stacked.T).T.reshape(count, 6, 6)
+        joint_velocity = np.asarray(self.data.qvel, dtype=np.float64)[self.dofs]
+        ee_twist = jacobian @ joint_velocity
+        positions, rotations = self.poses()
+        return LinkKinematics(
+            names=self.names,
+            positions=positions,
+            rotations=rotations,
+            twist_maps=twist_maps,
+            drift=link_jacobians @ joint_velocity - twist_maps @ ee_twist,
+        )
+
+
+def _named_id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str, label: str) -> int:
+    index = mujoco.mj_name2id(model, kind, name)
+    if index < 0:
+        count = {"site": model.nsite, "joint": model.njnt, "body": model.nbody}[label]
+        names = [mujoco.mj_id2name(model, kind, i) for i in range(count)]
+        robot = [n for n in names if n and n.startswith(("robot", "gripper"))] or [n for n in names if n]
+        raise ValueError(f"the robot has no {label} {name!r}; its {label}s are {robot}")
+    return int(index)
+
+
+def held_object(
+    contact_geoms: np.ndarray, left_finger: np.ndarray, right_finger: np.ndarray, geom_object: np.ndarray
+) -> int:
+    """The object both fingers touch (the gripper holds it), or -1.
+
+    Args:
+        contact_geoms: (n, 2) geom ids of the active contacts (``data.contact.geom``).
+        left_finger, right_finger: (ngeom,) bool masks of each finger's geoms (pads included).
+        geom_object: (ngeom,) index of the movable object each geom belongs to, -1 for none.
+
+    Returns:
+        The object index (into whatever list ``geom_object`` indexes), -1 when no object is
+        touched by both fingers; if several are, the one with the most finger contacts.
+
+    Example:
+        >>> left = np.array([True, False, False, False]); right = np.array([False, True, False, False])
+        >>> owner = np.array([-1, -1, 0, 1])
+        >>> held_object(np.array([[0, 2], [3, 1], [2, 1]]), left, right, owner)
+        0
+    """
+    contact_geoms = np.asarray(contact_geoms, dtype=np.int64).reshape(-1, 2)
+    if len(contact_geoms) == 0:
+        return -1
+    first, second = contact_geoms[:, 0], contact_geoms[:, 1]
+    scores: dict[int, list[int]] = {}
+    for finger_geom, other in ((first, second), (second, first)):
+        for side, mask in enumerate((left_finger, right_finger)):
+            touching = geom_object[other[mask[finger_geom]]]
+            for obj in touching[touching >= 0].tolist():
+                scores.setdefault(obj, [0, 0])[side] += 1
+    both = [(left + right, obj) for obj, (left, right) in scores.items() if left and right]
+    return max(both)[1] if both else -1
