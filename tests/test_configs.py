@@ -158,3 +158,63 @@ def test_help_lists_groups_and_presets():
         assert line in out.stdout
     for preset in _options("experiment"):
         assert f"\n{preset} " in out.stdout, preset
+
+
+def _flat(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in tree.items():
+        out |= _flat(value, f"{prefix}{key}.") if isinstance(value, dict) else {f"{prefix}{key}": value}
+    return out
+
+
+def _own_keys(path: Path) -> dict:
+    """The dotted keys a config file sets itself (its defaults list left out)."""
+    own = OmegaConf.to_container(OmegaConf.load(path))
+    own.pop("defaults", None)
+    return _flat(own)
+
+
+def _flat_filter(option: str) -> dict:
+    return _flat(OmegaConf.to_container(_compose([f"+filter={option}"]).filter, resolve=True))
+
+
+@pytest.mark.parametrize("option", [o for o in _options("filter") if o != "aegis"])
+def test_every_other_filter_inherits_aegis_and_changes_only_what_it_sets(option):
+    defaults = OmegaConf.load(CONF / "filter" / f"{option}.yaml").defaults
+    assert list(defaults)[:1] == ["aegis"] and list(defaults)[-1] == "_self_"
+    base, derived, own = _flat_filter("aegis"), _flat_filter(option), _own_keys(CONF / "filter" / f"{option}.yaml")
+    assert set(own) <= set(derived)
+    assert {k: v for k, v in derived.items() if k not in own} == {k: v for k, v in base.items() if k not in own}
+    assert derived["name"] == option
+
+
+def test_aegis_t_is_aegis_in_translational_mode():
+    base, derived = _flat_filter("aegis"), _flat_filter("aegis_t")
+    assert {k for k in base if base[k] != derived[k]} == {"name", "cbf.mode"}
+    assert derived["cbf.mode"] == "translational"
+
+
+PIECES = {"oracle_seg": ("oracle", "segmentation"), "oracle_gdino": ("oracle", "groundingdino"),
+          "vlm_seg": ("vlm", "segmentation"), "vlm_gdino": ("vlm", "groundingdino")}
+
+
+@pytest.mark.parametrize("preset", sorted(PIECES))
+def test_perception_presets_are_identify_times_ground_pieces(preset):
+    from inspect import signature
+
+    from aegis_gym.wrappers.perception import ObstacleGroundingWrapper
+
+    identify, ground = PIECES[preset]
+    grounding = OmegaConf.to_container(_compose([f"perception={preset}"]).perception.grounding, resolve=True)
+    assert (grounding["identify"], grounding["ground"]) == (identify, ground)
+    assert ("vlm" in grounding) == (identify == "vlm") and ("detector" in grounding) == (ground == "groundingdino")
+    assert ("keep_fraction" in grounding) == (ground == "segmentation")
+    assert grounding["fallback"] == ("oracle" if preset == "oracle_seg" else "none")
+    assert grounding["cameras"] == ["agentview", "backview"] and grounding["voxel_size"] == 0.005
+    assert set(grounding) <= set(signature(ObstacleGroundingWrapper).parameters)  # every key is an argument
+
+
+def test_vla_policies_render_at_the_reference_resolution():
+    for policy, size in (("pi05", 256), ("openvla_oft", 256), ("scripted", 128)):
+        cfg = OmegaConf.to_container(_compose([f"policy={policy}"]), resolve=True)
+        assert cfg["env"]["kwargs"]["camera_size"] == size, policy

@@ -1,4 +1,4 @@
-# AEGIS, full action space: u = [u_v, u_omega, u_z] in R^9 (DESIGN.md section 5).
+# AEGIS, full action space: u = [u_v, u_omega, u_z] in R^9 (docs/design.md section 5).
 name: aegis
 fit:                          # EllipsoidFitWrapper
   ee_semi_axes: [0.06, 0.12, 0.11]   # end-effector ellipsoid in the gripper frame (m)

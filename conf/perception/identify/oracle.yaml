@@ -1,0 +1,2 @@
+# Identify: the scenario's active obstacle, named by the simulator (privileged).
+identify: oracle
