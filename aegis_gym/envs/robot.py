@@ -228,9 +228,9 @@ class ArmKinematics:
         link_jacobians = np.empty((count, 6, len(self.dofs)))
         for row, body in enumerate(self.bodies):
             link_jacobians[row] = self._jacobian(body)
-        # T_L = J_L M⁻¹Jᵀ (J M⁻¹ Jᵀ)⁻¹ for all links at once: solve with the symmetric operational matrix.
-        stacked = (link_jacobians @ inverse_mass_jt).reshape(6 * count, 6)
-        twist_maps = np.linalg.solve(operational, stacked.T).T.reshape(count, 6, 6)
+        # T_L = J_L M⁻¹Jᵀ (J M⁻¹ Jᵀ)⁺ for all links at once; the pseudo-inverse (as OSC_POSE uses) keeps
+        # singular configurations (and arms with fewer than 6 joints) finite.
+        twist_maps = link_jacobians @ inverse_mass_jt @ _symmetric_pinv(operational)
         joint_velocity = np.asarray(self.data.qvel, dtype=np.float64)[self.dofs]
         ee_twist = jacobian @ joint_velocity
         positions, rotations = self.poses()
@@ -241,6 +241,13 @@ class ArmKinematics:
             twist_maps=twist_maps,
             drift=link_jacobians @ joint_velocity - twist_maps @ ee_twist,
         )
+
+
+def _symmetric_pinv(matrix: np.ndarray, rcond: float = 1e-10) -> np.ndarray:
+    """Pseudo-inverse of a symmetric positive semi-definite matrix (eigenvalues below rcond·max dropped)."""
+    values, vectors = np.linalg.eigh(matrix)
+    keep = values > rcond * values[-1]
+    return (vectors[:, keep] / values[keep]) @ vectors[:, keep].T
 
 
 def _named_id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str, label: str) -> int:
