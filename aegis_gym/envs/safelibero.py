@@ -17,6 +17,7 @@ exactly robosuite's (OpenGL convention, upside down), so every published VLA pre
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 from typing import Any
@@ -24,12 +25,14 @@ from typing import Any
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 from gymnasium import spaces
 
 from aegis_gym.envs import datapack
 from aegis_gym.envs.actions import check_pose_action
 from aegis_gym.envs.contacts import IMMOBILE, OTHER, WATCHED, SubstepContactLog
+from aegis_gym.envs.robot import ArmKinematics, LinkKinematics, body_points, held_object
 from aegis_gym.envs.scene import CameraFrame
 
 CAMERAS = ("agentview", "robot0_eye_in_hand", "backview")
@@ -556,11 +559,16 @@ class SafeLiberoScene:
         return np.array([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]])
 
     def obstacle_mask(self, frame: CameraFrame, obstacle: str) -> np.ndarray:
+        """Mask of an obstacle's geoms in ``frame``; any movable object (a pedestal, a bowl) works too."""
         if frame.segmentation is None:
             raise ValueError("frame has no segmentation; call camera_frame(..., segmentation=True)")
-        if obstacle not in self.obstacle_geoms:
-            raise ValueError(f"unknown obstacle {obstacle!r}; obstacles in this scene: {self._obstacle_list}")
-        return np.isin(frame.segmentation, self.obstacle_geoms[obstacle])
+        geoms = self.obstacle_geoms.get(obstacle)
+        if geoms is None:
+            if obstacle not in self._root_body:
+                raise ValueError(f"unknown obstacle {obstacle!r}; obstacles in this scene: {self._obstacle_list}, "
+                                 f"other objects: {sorted(set(self._root_body) - set(self._obstacle_list))}")
+            geoms = np.flatnonzero(self._geom_object == self._movable.index(obstacle))
+        return np.isin(frame.segmentation, geoms)
 
     def obstacle_contacts(self) -> list[tuple[str, str]]:
         data = self.sim.data
@@ -707,3 +715,68 @@ class SafeLiberoScene:
             if fixture is None:
                 raise ValueError(f"unknown region or object {name!r}") from None
             return np.array(self.sim.data.xpos[model.body_name2id(fixture.root_body)], dtype=np.float64)
+
+    # ------------------------------------------------------------------ whole-robot protection
+    @functools.cached_property
+    def _fingers(self) -> tuple[np.ndarray, np.ndarray]:
+        """(ngeom,) bool masks of the left and right finger geoms (pads included)."""
+        model = self.sim.model
+        important = self.sim_env.robots[0].gripper.important_geoms
+        masks = []
+        for side in ("left_finger", "right_finger"):
+            mask = np.zeros(model._model.ngeom, dtype=bool)
+            mask[[model.geom_name2id(name) for name in important[side]]] = True
+            masks.append(mask)
+        return masks[0], masks[1]
+
+    def held_object(self) -> str:
+        """The movable object both fingers touch now (the gripper holds it), ``""`` for none."""
+        data = self.sim.data._data
+        left, right = self._fingers
+        index = held_object(np.asarray(data.contact.geom[: data.ncon]), left, right, self._geom_object)
+        return self._movable[index] if index >= 0 else ""
+
+    def object_points(self, name: str) -> np.ndarray:
+        """(n, 3) world points bounding a movable object's collision geometry (its own shape, privileged)."""
+        if name not in self._root_body:
+            raise ValueError(f"unknown object {name!r}; objects: {self._movable}")
+        model, data = self.sim.model._model, self.sim.data._data
+        return body_points(model, data, self._root_body[name], subtree=True)
+
+    def gripper_points(self) -> np.ndarray:
+        """(n, 3) world points bounding the gripper's geometry (hand and fingers): the robot's self-filter."""
+        model, data = self.sim.model._model, self.sim.data._data
+        return body_points(model, data, self._eef_body, collision=False, subtree=True)
+
+    def link_points(self, name: str) -> np.ndarray:
+        """(n, 3) points bounding robot link ``name``'s collision geometry (its visual one if it has none), in the link frame."""
+        model = self.sim.model._model
+        body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+        if body < 0 or not self._is_robot_body(body):
+            links = [model.body(b).name for b in range(model.nbody) if self._is_robot_body(b)]
+            raise ValueError(f"the robot has no link {name!r}; its bodies are {links}")
+        return body_points(model, None, body)
+
+    def _is_robot_body(self, body: int) -> bool:
+        model = self.sim.model._model
+        return int(model.body_rootid[body]) == int(model.body_rootid[self._eef_body])
+
+    @functools.cached_property
+    def _arm_cache(self) -> dict[tuple[str, ...], ArmKinematics]:
+        return {}
+
+    def _arm(self, names: tuple[str, ...]) -> ArmKinematics:
+        cache = self._arm_cache
+        if names not in cache:
+            robot = self.sim_env.robots[0]
+            model, data = self.sim.model._model, self.sim.data._data
+            cache[names] = ArmKinematics(model, data, model.site(self._eef_site).name, robot.robot_model.joints, names)
+        return cache[names]
+
+    def link_poses(self, names) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 3) world positions and (n, 3, 3) rotations of robot link bodies (their frames' origins)."""
+        return self._arm(tuple(names)).poses()
+
+    def link_kinematics(self, names) -> LinkKinematics:
+        """Poses, twist maps T_L = J_L J⁺ and null-space drift of robot links (:mod:`aegis_gym.envs.robot`)."""
+        return self._arm(tuple(names)).compute()
