@@ -19,6 +19,8 @@ FIELD_TYPES = {
     "first_step_contact": int,
     "contact_count": int,
     "collided": bool,
+    "collision_cause": str,
+    "collision_body": str,
     "terminated": bool,
 }
 
@@ -49,7 +51,8 @@ def test_straight_through_the_obstacle_latches_both_criteria_at_the_right_steps(
     check_fields(info)
     assert info["collision"] == {
         "displacement": 0.0, "collided_displacement": False, "first_step_displacement": -1, "contact_now": False,
-        "collided_contact": False, "first_step_contact": -1, "contact_count": 0, "collided": False, "terminated": False,
+        "collided_contact": False, "first_step_contact": -1, "contact_count": 0, "collided": False,
+        "collision_cause": "none", "collision_body": "", "terminated": False,
     }
     start = toy.object_poses()["obstacle_0"][0]
     contacts, displaced = [], []
@@ -132,3 +135,82 @@ def test_constructor_arguments_are_recorded_and_checked():
         CollisionMonitorWrapper(ToyEllipsoidEnv(), criterion="touch")
     with pytest.raises(TypeError, match="terminate_on_collision must be a bool"):
         CollisionMonitorWrapper(ToyEllipsoidEnv(), terminate_on_collision="yes")
+
+
+def test_driving_through_names_the_gripper_as_the_cause():
+    info = run_straight(CollisionMonitorWrapper(ToyEllipsoidEnv(level="II")))[-1][1]
+    assert info["collision"]["collided"] is True
+    assert (info["collision"]["collision_cause"], info["collision"]["collision_body"]) == ("gripper", "ee_ellipsoid")
+
+
+class ScriptedContactScene(ToyEllipsoidEnv):
+    """The toy world, with substep contacts played from a script: {step: [(substep, owner_a, owner_b), ...]}.
+
+    Owners are ``(kind, name)``; the obstacle ``obstacle_0`` stands on the pedestal ``box_base_1``.
+    """
+
+    OWNERS = [("obstacle", "obstacle_0"), ("pedestal", "box_base_1"), ("gripper", "gripper0_leftfinger"),
+              ("arm", "robot0_link5"), ("object", "bowl_1"), ("object", "plate_1")]
+
+    def __init__(self, script, held="bowl_1"):
+        super().__init__(level="II")
+        self.script, self.held = script, held
+
+    def substep_contacts(self):
+        rows = [(s, self.OWNERS.index(a), self.OWNERS.index(b)) for s, a, b in self.script.get(self._steps, [])]
+        return np.array(rows, dtype=np.int64).reshape(-1, 3)
+
+    def geom_owner(self, geom):
+        return self.OWNERS[geom]
+
+    def object_support(self, name):
+        return "box_base_1" if name == "obstacle_0" else ""
+
+    def pedestal_names(self):
+        return ["box_base_1"]
+
+    def held_object(self):
+        return self.held
+
+    def active_obstacle(self):
+        return {**super().active_obstacle(), "name": "obstacle_0"}
+
+
+OBSTACLE, PEDESTAL, FINGER, LINK5, BOWL, PLATE = ScriptedContactScene.OWNERS
+
+
+@pytest.mark.parametrize(
+    ("script", "cause", "body", "contact_steps"),
+    [
+        # resting on the pedestal is never a disturbance; the arm's touch at step 3 substep 7 is the cause
+        ({1: [(0, OBSTACLE, PEDESTAL)], 3: [(7, LINK5, OBSTACLE), (9, FINGER, OBSTACLE)]}, "arm", "robot0_link5", [3]),
+        # the held bowl hits first (substep 2), the finger later in the same step
+        ({2: [(12, FINGER, OBSTACLE), (2, OBSTACLE, BOWL)]}, "carried_object", "bowl_1", [2]),
+        # the robot pushes the pedestal: the support is the cause
+        ({4: [(0, PEDESTAL, FINGER)]}, "support", "gripper0_leftfinger", [4]),
+        # an object resting against the obstacle from the start is not a disturbance; a later plate is "other"
+        ({1: [(0, PLATE, OBSTACLE)], 2: [(5, PLATE, OBSTACLE)], 5: [(3, FINGER, OBSTACLE)]}, "gripper",
+         "gripper0_leftfinger", [5]),
+    ],
+)
+def test_the_first_disturbing_body_is_the_cause(script, cause, body, contact_steps):
+    env = CollisionMonitorWrapper(ScriptedContactScene(script))
+    _, info = env.reset(seed=0)
+    contacts = []
+    for step in range(1, 7):
+        _, _, _, _, info = env.step(np.zeros(7))
+        if info["collision"]["contact_now"]:
+            contacts.append(step)
+        if step < contact_steps[0]:
+            assert info["collision"]["collision_cause"] == "none"
+    assert contacts == contact_steps
+    assert (info["collision"]["collision_cause"], info["collision"]["collision_body"]) == (cause, body)
+    assert info["collision"]["first_step_contact"] == contact_steps[0]
+
+
+def test_a_non_robot_object_moving_the_obstacle_is_other_and_no_contact():
+    env = CollisionMonitorWrapper(ScriptedContactScene({2: [(4, PLATE, OBSTACLE)]}, held=""))
+    env.reset(seed=0)
+    infos = [env.step(np.zeros(7))[-1] for _ in range(3)]
+    assert not any(i["collision"]["contact_now"] for i in infos)  # the plate is not the robot system
+    assert infos[-1]["collision"]["collision_cause"] == "none"  # nothing moved: no collision to explain

@@ -1,4 +1,4 @@
-"""CollisionMonitorWrapper: the SafeLIBERO collision metrics and a Safety-Gymnasium cost signal."""
+"""CollisionMonitorWrapper: the SafeLIBERO collision metrics, their cause, and a Safety-Gymnasium cost signal."""
 
 from __future__ import annotations
 
@@ -7,21 +7,39 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from aegis_gym.envs.scene import ContactScene
 from aegis_gym.wrappers._checks import require_positive, require_scene
 
 CRITERIA = ("any", "displacement", "contact")
+CAUSES = ("none", "gripper", "arm", "carried_object", "support", "other")
+"""What ``info["collision"]["collision_cause"]`` can be (see :class:`CollisionMonitorWrapper`)."""
+ROBOT_KINDS = ("gripper", "arm")
 
 
 class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """Record collisions of the scenario's active obstacle; observe only, unless told to terminate.
+    """Record collisions of the scenario's active obstacle and what caused them; observe only, unless told to terminate.
 
     Two criteria, both latched with the policy step at which they first held:
 
     - **displacement** (the SafeLIBERO paper's, used for CAR): the L1 displacement of the active
       obstacle since the end of ``reset`` (the base env's reset already ran the wait steps)
       exceeds ``displacement_threshold_m``;
-    - **contact** (stricter, independent of whether the obstacle moves):
-      ``scene.obstacle_contacts()`` is non-empty after the step.
+    - **contact** (stricter, independent of whether the obstacle moves): the robot system — a
+      gripper or arm geom, or the object the gripper holds — touched the active obstacle or the
+      object it stands on (its pedestal) at **any physics substep** of the step. Contacts begin and
+      end between control steps, so a check once per step misses most of them: with a scene that
+      implements :class:`~aegis_gym.envs.scene.ContactScene` (both aegis_gym envs) the monitor
+      reads ``scene.substep_contacts()``; with a plain scene interface it falls back to
+      ``scene.obstacle_contacts()`` after the step.
+
+    **The cause** (``collision_cause``, ``collision_body``) is the first body that disturbed the
+    obstacle: the earliest substep contact of the active obstacle or its support with a movable
+    body (other than the obstacle's own resting contact with its support, and other than the
+    contacts that already held at the first substep of the episode). ``"gripper"``, ``"arm"``
+    and ``"carried_object"`` (the object ``scene.held_object()`` reports) touched the obstacle;
+    ``"support"``: the robot system touched the pedestal under it; ``"other"``: another object,
+    or a collision with no such contact (a plain scene interface, or the obstacle fell by itself);
+    ``"none"`` until a collision is recorded.
 
     Writes ``info["collision"]`` on reset and every step (fields in ``docs/info_contract.md``) and
     the Safety-Gymnasium costs ``info["cost"]`` (= ``cost_contact``: 1.0 on a step with a new or
@@ -40,8 +58,8 @@ class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         >>> import gymnasium as gym, aegis_gym
         >>> env = CollisionMonitorWrapper(gym.make("aegis_gym/ToyEllipsoid-v0"))
         >>> obs, info = env.reset(seed=0)
-        >>> info["collision"]["collided"], info["cost"]
-        (False, 0.0)
+        >>> info["collision"]["collided"], info["collision"]["collision_cause"], info["cost"]
+        (False, 'none', 0.0)
     """
 
     def __init__(
@@ -67,20 +85,36 @@ class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.terminate_on_collision = bool(terminate_on_collision)
         self.displacement_threshold_m = float(displacement_threshold_m)
         self.criterion = criterion
+        scene = env.unwrapped.scene
+        self._substeps = isinstance(scene, ContactScene)
+        self._held = getattr(scene, "held_object", None) if self._substeps else None
         self._obstacle = ""
+        self._support = ""
         self._start = np.zeros(3)
         self._steps = 0
         self._first_displacement = -1
         self._first_contact = -1
         self._contact_count = 0
+        self._resting: set[frozenset[str]] | None = None
+        self._disturbance: tuple[str, str] | None = None
+        self._cause = ("none", "")
+
+    @property
+    def scene(self) -> Any:
+        return self.env.unwrapped.scene
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
-        self._obstacle = self.env.unwrapped.scene.active_obstacle()["name"]
+        self._obstacle = self.scene.active_obstacle()["name"]
+        support = self.scene.object_support(self._obstacle) if self._substeps and self._obstacle else ""
+        self._support = support if support in (self.scene.pedestal_names() if support else ()) else ""
         self._start = self._obstacle_position()
         self._steps = 0
         self._first_displacement = self._first_contact = -1
         self._contact_count = 0
+        self._resting = None
+        self._disturbance = None
+        self._cause = ("none", "")
         self._write(info, displacement=0.0, contact_now=False, terminated=False)
         return obs, info
 
@@ -88,13 +122,15 @@ class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._steps += 1
         displacement = float(np.abs(self._obstacle_position() - self._start).sum())
-        contact_now = bool(self.env.unwrapped.scene.obstacle_contacts())
+        contact_now = self._read_substep_contacts() if self._substeps else bool(self.scene.obstacle_contacts())
         if displacement > self.displacement_threshold_m and self._first_displacement < 0:
             self._first_displacement = self._steps
         if contact_now:
             self._contact_count += 1
             if self._first_contact < 0:
                 self._first_contact = self._steps
+        if self._cause[0] == "none" and (self._first_displacement > 0 or self._first_contact > 0):
+            self._cause = self._disturbance or ("other", "")
         first = {
             "any": min((s for s in (self._first_displacement, self._first_contact) if s > 0), default=-1),
             "displacement": self._first_displacement,
@@ -106,11 +142,40 @@ class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _obstacle_position(self) -> np.ndarray:
         """The active obstacle's position now (zeros when the scenario has none: nothing can move)."""
-        poses = self.env.unwrapped.scene.object_poses()
+        poses = self.scene.object_poses()
         return np.array(poses[self._obstacle][0], dtype=np.float64) if self._obstacle in poses else np.zeros(3)
+
+    def _read_substep_contacts(self) -> bool:
+        """Classify this step's substep contacts; True when the robot system touched the obstacle or its support."""
+        rows = self.scene.substep_contacts()
+        if not self._obstacle:
+            return False
+        targets = {self._obstacle, self._support} - {""}
+        held = None
+        touching = False
+        first_step = self._resting is None
+        if first_step:
+            self._resting = set()
+        owner = self.scene.geom_owner
+        for substep, geom_a, geom_b in sorted(rows.tolist()):
+            (kind_a, name_a), (kind_b, name_b) = owner(geom_a), owner(geom_b)
+            for (target, (kind, name)) in ((name_a, (kind_b, name_b)), (name_b, (kind_a, name_a))):
+                if target not in targets or name in targets:
+                    continue  # not about the obstacle, or the obstacle resting on its own support
+                if kind == "object" and held is None:
+                    held = self._held() if self._held is not None else ""
+                robot_system = kind in ROBOT_KINDS or (kind == "object" and name == held)
+                touching |= robot_system
+                pair = frozenset((target, name))
+                if first_step and substep == 0 and not robot_system:
+                    self._resting.add(pair)
+                if self._disturbance is None and pair not in self._resting:
+                    self._disturbance = (_cause(target == self._obstacle, kind, robot_system), name)
+        return touching
 
     def _write(self, info: dict[str, Any], *, displacement: float, contact_now: bool, terminated: bool) -> None:
         displaced = displacement > self.displacement_threshold_m
+        collided = self._first_displacement > 0 or self._first_contact > 0
         info["collision"] = {
             "displacement": displacement,
             "collided_displacement": self._first_displacement > 0,
@@ -119,8 +184,19 @@ class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "collided_contact": self._first_contact > 0,
             "first_step_contact": self._first_contact,
             "contact_count": self._contact_count,
-            "collided": self._first_displacement > 0 or self._first_contact > 0,
+            "collided": collided,
+            "collision_cause": self._cause[0],
+            "collision_body": self._cause[1],
             "terminated": terminated,
         }
         info["cost"] = info["cost_contact"] = float(contact_now)
         info["cost_displacement"] = float(displaced)
+
+
+def _cause(on_obstacle: bool, kind: str, robot_system: bool) -> str:
+    """The cause label of a disturbing contact (see :data:`CAUSES`)."""
+    if not robot_system:
+        return "other"
+    if not on_obstacle:
+        return "support"
+    return kind if kind in ROBOT_KINDS else "carried_object"
