@@ -6,8 +6,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# Debian libraries: EGL/Mesa for headless MuJoCo rendering (MUJOCO_GL=egl), libusb for open3d.
-debs=(libusb-1.0-0 libegl1 libegl-mesa0 libgl1-mesa-dri libglu1-mesa)
+# Debian packages: EGL/Mesa for headless MuJoCo rendering (MUJOCO_GL=egl), libusb for open3d, and a
+# single-node Slurm (slurm-wlm, munge) for tests/test_slurm.py, which starts its own daemons.
+debs=(libusb-1.0-0 libegl1 libegl-mesa0 libgl1-mesa-dri libglu1-mesa slurm-wlm munge)
 missing=()
 if command -v dpkg >/dev/null 2>&1; then
   for deb in "${debs[@]}"; do dpkg -s "$deb" >/dev/null 2>&1 || missing+=("$deb"); done
@@ -18,7 +19,8 @@ if [ ${#missing[@]} -gt 0 ]; then
     apt-get update -qq
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}"
   else
-    echo "warning: missing Debian packages ${missing[*]}; install them with: sudo apt-get install ${missing[*]}" >&2
+    echo "warning: not root, so the Debian packages ${missing[*]} are not installed;" \
+      "install them with: sudo apt-get install ${missing[*]} (without slurm-wlm/munge the Slurm test skips)" >&2
   fi
 fi
 
@@ -30,4 +32,9 @@ command -v "$python" >/dev/null 2>&1 || python=python3
 extras=${AEGIS_EXTRAS:-test,torch}
 if [ "${AEGIS_NO_TORCH:-0}" = 1 ]; then extras=test; fi
 .venv/bin/python -m pip install -q -e ".[${extras}]"
+
+# robosuite warns on every import until a private macro file exists; its own setup script copies the
+# defaults (same values), interactively. Do the same copy here.
+robosuite_dir=$(.venv/bin/python -c 'import importlib.util; print(importlib.util.find_spec("robosuite").submodule_search_locations[0])')
+[ -f "$robosuite_dir/macros_private.py" ] || cp "$robosuite_dir/macros.py" "$robosuite_dir/macros_private.py"
 echo "aegis_gym installed in .venv (extras: ${extras}). Activate with: source .venv/bin/activate"
