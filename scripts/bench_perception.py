@@ -21,8 +21,10 @@ Prints one JSON object; targets: grounding + fit ≤ 30 ms, centre error ≤ 3 c
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import statistics
+import sys
 import time
 
 import gymnasium as gym
@@ -123,13 +125,14 @@ def main() -> None:
         parser.error("--repeats must be >= 1")
     suites = ["toy"] if args.env == "toy" else args.suites
     tasks = [t for t in args.tasks if t in (0, 1)] if args.env == "toy" else args.tasks
-    rows = [
-        measure(args, suite, task, level, episode)
-        for suite in suites
-        for level in args.levels
-        for task in tasks
-        for episode in args.episodes
-    ]
+    with contextlib.redirect_stdout(sys.stderr):  # stdout carries only the JSON object
+        rows = [
+            measure(args, suite, task, level, episode)
+            for suite in suites
+            for level in args.levels
+            for task in tasks
+            for episode in args.episodes
+        ]
     summary = {key: summarise(rows, key) for key in (*TARGETS, "render_ms", "grounding_ms", "fit_ms", "geom_center_error_m")}
     stages = {stage: statistics.fmean(row["stage_counts"][stage] for row in rows) for stage in rows[0]["stage_counts"]}
     report = {

@@ -19,7 +19,9 @@ env's bare step is far cheaper than a simulator's, so its ratio is large by cons
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import sys
 import time
 from typing import Any
 
@@ -133,9 +135,10 @@ def main(argv: list[str] | None = None) -> dict:
             aegis_gym.SAFELIBERO_ID, SAFELIBERO_KWARGS, random_actions, "uniform(-0.3, 0.3), gripper open"
         )
     result: dict[str, Any] = {"target_overhead_ratio": 0.03}
-    for name, (env_id, env_kwargs, make_actions, description) in benches.items():
-        actions = make_actions(args.steps, args.seed)
-        result[name] = {**compare(env_id, env_kwargs, actions, args.seed, args.repeats), "actions": description}
+    with contextlib.redirect_stdout(sys.stderr):  # stdout carries only the JSON object
+        for name, (env_id, env_kwargs, make_actions, description) in benches.items():
+            actions = make_actions(args.steps, args.seed)
+            result[name] = {**compare(env_id, env_kwargs, actions, args.seed, args.repeats), "actions": description}
     print(json.dumps(result))
     return result
 

@@ -4,13 +4,15 @@ Usage:
     python scripts/eval_scripted.py [--suites spatial object goal long] [--tasks 0 1 2 3]
                                     [--level I] [--episodes 0-9] [--out runs/eval_scripted.json]
 
-Prints a Markdown table (task, successes, TSR, mean steps, contact collisions) and, last, one JSON
-object; the JSON is also written to ``--out`` after every task so an interrupted run keeps its rows.
+Prints a Markdown table (task, successes, TSR, mean steps, contact collisions) on stderr as the tasks
+finish and one JSON object on stdout at the end; the JSON is also written to ``--out`` after every
+task so an interrupted run keeps its rows.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -72,16 +74,17 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    print("| suite | task | name | successes | TSR | mean steps | contact rate |")
-    print("|---|---|---|---|---|---|---|")
-    for suite in args.suites:
-        for task in args.tasks:
-            result = evaluate(suite, task, args.level, episodes, args.verbose)
-            results.append(result)
-            print(f"| {suite} | {task} | {result['task_name']} | {result['successes']}/{result['episodes']} | "
-                  f"{100 * result['tsr']:.0f} % | {result['mean_steps']:.0f} | {100 * result['contact_rate']:.0f} % |",
-                  flush=True)
-            out.write_text(json.dumps({"results": results}, indent=1))
+    with contextlib.redirect_stdout(sys.stderr):  # stdout carries only the JSON object
+        print("| suite | task | name | successes | TSR | mean steps | contact rate |")
+        print("|---|---|---|---|---|---|---|")
+        for suite in args.suites:
+            for task in args.tasks:
+                result = evaluate(suite, task, args.level, episodes, args.verbose)
+                results.append(result)
+                print(f"| {suite} | {task} | {result['task_name']} | {result['successes']}/{result['episodes']} | "
+                      f"{100 * result['tsr']:.0f} % | {result['mean_steps']:.0f} | "
+                      f"{100 * result['contact_rate']:.0f} % |", flush=True)
+                out.write_text(json.dumps({"results": results}, indent=1))
     summary = {
         "level": args.level, "episodes": episodes,
         "tsr_by_task": {f"{r['suite']}/{r['task']}": r["tsr"] for r in results},
