@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
@@ -20,7 +21,8 @@ from aegis_gym.pipeline import run
 from aegis_gym.pipeline.results import read_jsonl
 from aegis_gym.pipeline.video import MISSING_IMAGEIO
 from aegis_gym.policies import PolicyServerUnreachable
-from aegis_gym.policies.base import Policy
+from aegis_gym.envs.toy import ToyEllipsoidEnv
+from aegis_gym.policies.base import ChunkedPolicy, Policy
 
 ROOT = Path(__file__).resolve().parents[1]
 RECORD_FIELDS = {
@@ -328,3 +330,41 @@ def test_a_nan_action_is_an_error_record_naming_it(tmp_path):
     assert record["status"] == "error"
     assert record["error"].startswith("ValueError: action must be finite, got [nan, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]")
     assert (record["action_clipped_steps"], record["action_max_overshoot"]) == (0, 0.0)
+
+
+class ImageRequestCountingToy(ToyEllipsoidEnv):
+    """The toy world, remembering after how many steps the loop asked for the next observation's images."""
+
+    requests: list[list[int]] = []
+
+    def reset(self, *, seed=None, options=None):
+        ImageRequestCountingToy.requests.append([])
+        return super().reset(seed=seed, options=options)
+
+    def request_images(self) -> None:
+        ImageRequestCountingToy.requests[-1].append(self._steps)
+        getattr(super(), "request_images", lambda: None)()
+
+
+class FiveStepChunks(ChunkedPolicy):
+    def predict_chunk(self, obs, info):
+        chunk = np.zeros((10, 7))
+        chunk[:, 6] = -1.0
+        return chunk
+
+
+COUNTING_TOY_ID = "aegis_gym_tests/ImageRequestCountingToy-v0"
+
+
+@pytest.mark.parametrize(("policy", "requested_after"), [
+    (["policy=zero", "policy._target_=test_pipeline.FiveStepChunks", "+policy.replan_steps=5", "policy.name=chunks"],
+     [4, 9, 14, 19]),
+    (["policy=zero"], []),
+])
+def test_the_loop_requests_images_only_before_the_steps_a_policy_reads(tmp_path, policy, requested_after):
+    if COUNTING_TOY_ID not in gym.envs.registration.registry:
+        gym.register(id=COUNTING_TOY_ID, entry_point=ImageRequestCountingToy, disable_env_checker=True)
+    ImageRequestCountingToy.requests = []
+    run(toy_config(tmp_path, *policy, f"env.id={COUNTING_TOY_ID}", "env.episodes=[0,1]"))
+    assert ImageRequestCountingToy.requests[-2:] == [requested_after, requested_after]
+    assert all(r["status"] == "ok" for r in read_jsonl(tmp_path / "episodes.jsonl"))
