@@ -158,7 +158,7 @@ def test_jpeg_lanczos_resize_keeps_colours_and_layout():
     assert out.shape == (224, 224, 3) and out.dtype == np.uint8
     assert_colour(out[50, 50], (255, 0, 0))
     assert_colour(out[170, 170], (BACKGROUND,) * 3, tolerance=3)
-    with pytest.raises(ValueError, match="size must be >= 1, got 0"):
+    with pytest.raises(ValueError, match="size must be an integer >= 1; got 0"):
         resize_jpeg_lanczos(image, 0)
 
 

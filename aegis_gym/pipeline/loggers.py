@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from aegis_gym.errors import ConfigError
 from aegis_gym.pipeline.summary import RunningRates, table_rows
 
 EPISODE_METRICS = (
@@ -48,7 +49,7 @@ class WandbLogger(NullLogger):
         tags: list[str] | tuple[str, ...] = (), group: str | None = None,
     ) -> None:
         if mode not in (None, "online", "offline", "disabled"):
-            raise ValueError(f"logger.mode must be online, offline, disabled or null, got {mode!r}")
+            raise ConfigError(f"logger.mode must be online, offline, disabled or null, got {mode!r}")
         self.project, self.entity, self.mode, self.tags, self.group = project, entity, mode, list(tags), group
         self._run: Any = None
         self._rates = RunningRates()

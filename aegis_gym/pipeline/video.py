@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 
+from aegis_gym.checks import count
+
 MISSING_IMAGEIO = (
     "output.video=true needs imageio and imageio-ffmpeg (pip install 'aegis_gym[video]'); "
     "the run goes on without videos"
@@ -35,10 +37,8 @@ class VideoRecorder:
     """
 
     def __init__(self, path: str | os.PathLike, fps: int = 20) -> None:
-        if int(fps) < 1:
-            raise ValueError(f"fps must be >= 1, got {fps!r}")
         self.path = Path(path)
-        self.fps = int(fps)
+        self.fps = count("fps", fps)
         self.frames = 0
         self.error = ""
         self._writer: Any = None

@@ -13,6 +13,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
+from aegis_gym.errors import ConfigError
 from aegis_gym.policies.base import ChunkedPolicy, Policy
 from aegis_gym.policies.errors import PolicyServerError, PolicyServerTimeout, PolicyServerUnreachable
 
@@ -29,13 +30,13 @@ def register_policy(name: str, target: str) -> None:
     """Register ``target`` (``"package.module:ClassName"``) under ``name``.
 
     Raises:
-        ValueError: if ``name`` is taken or ``target`` is not ``"module:attribute"``.
+        aegis_gym.errors.ConfigError: if ``name`` is taken or ``target`` is not ``"module:attribute"``.
     """
     if name in _REGISTRY:
-        raise ValueError(f"policy {name!r} is already registered as {_REGISTRY[name]!r}")
+        raise ConfigError(f"policy {name!r} is already registered as {_REGISTRY[name]!r}")
     module, _, attribute = target.partition(":")
     if not module or not attribute:
-        raise ValueError(f"target must look like 'package.module:ClassName', got {target!r}")
+        raise ConfigError(f"target must look like 'package.module:ClassName', got {target!r}")
     _REGISTRY[name] = target
 
 
@@ -48,10 +49,10 @@ def policy_class(name: str) -> type[Policy]:
     """Import and return the class registered under ``name``.
 
     Raises:
-        ValueError: if ``name`` is not registered (the message lists the valid names).
+        aegis_gym.errors.ConfigError: if ``name`` is not registered (the message lists the valid names).
     """
     if name not in _REGISTRY:
-        raise ValueError(f"unknown policy {name!r}; valid names: {', '.join(policy_names())}")
+        raise ConfigError(f"unknown policy {name!r}; valid names: {', '.join(policy_names())}")
     module, _, attribute = _REGISTRY[name].partition(":")
     return getattr(importlib.import_module(module), attribute)
 

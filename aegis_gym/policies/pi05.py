@@ -23,6 +23,7 @@ import websockets.exceptions
 import websockets.sync.client
 import websockets.uri
 
+from aegis_gym.errors import ConfigError
 from aegis_gym.policies._remote import RemoteChunkedPolicy
 from aegis_gym.policies.errors import PolicyServerError, PolicyServerTimeout, PolicyServerUnreachable
 from aegis_gym.policies.preprocess import (
@@ -123,7 +124,7 @@ class Pi05Policy(RemoteChunkedPolicy):
         try:
             websockets.uri.parse_uri(self.url)
         except websockets.exceptions.InvalidURI as exc:
-            raise ValueError(f"host={host!r}, port={port!r} do not form a websocket URL: {exc}") from exc
+            raise ConfigError(f"host={host!r}, port={port!r} do not form a websocket URL: {exc}") from exc
         self.api_key_env = api_key_env
         self.metadata: dict[str, Any] | None = None
         self._ws: websockets.sync.client.ClientConnection | None = None
@@ -133,7 +134,7 @@ class Pi05Policy(RemoteChunkedPolicy):
             return None
         key = os.environ.get(self.api_key_env)
         if not key:
-            raise ValueError(f"api_key_env={self.api_key_env!r} names an environment variable that is not set")
+            raise ConfigError(f"api_key_env={self.api_key_env!r} names an environment variable that is not set")
         return {"Authorization": f"Api-Key {key}"}
 
     def _open(self) -> None:

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from aegis_gym.checks import count
 from aegis_gym.geometry.rotations import quat_to_axis_angle
 
 AGENTVIEW_IMAGE = "agentview_image"
@@ -68,8 +69,7 @@ def resize_with_pad(image: np.ndarray, height: int, width: int) -> np.ndarray:
         >>> out.shape, int(out[55, 0, 0]), int(out[56, 0, 0]), int(out[167, 0, 0]), int(out[168, 0, 0])
         ((224, 224, 3), 0, 200, 200, 0)
     """
-    if height < 1 or width < 1:
-        raise ValueError(f"height and width must be >= 1, got {height!r} x {width!r}")
+    height, width = count("height", height), count("width", width)
     cur_height, cur_width = image.shape[:2]
     if (cur_height, cur_width) == (height, width):
         return image
@@ -98,8 +98,7 @@ def resize_jpeg_lanczos(image: np.ndarray, size: int, jpeg_quality: int = 95) ->
         >>> resize_jpeg_lanczos(np.full((256, 256, 3), 90, np.uint8), 224).shape
         (224, 224, 3)
     """
-    if size < 1:
-        raise ValueError(f"size must be >= 1, got {size!r}")
+    size = count("size", size)
     buffer = io.BytesIO()
     Image.fromarray(image).save(buffer, format="JPEG", quality=jpeg_quality)
     decoded = Image.open(io.BytesIO(buffer.getvalue())).convert("RGB")
