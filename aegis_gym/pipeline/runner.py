@@ -37,9 +37,7 @@ from aegis_gym.pipeline.selection import EpisodeItem, plan_episodes
 from aegis_gym.pipeline.settings import RunSettings
 from aegis_gym.pipeline.summary import markdown_table
 from aegis_gym.pipeline.video import video_support
-from aegis_gym.pipeline.workers import run_in_workers
-
-Result = tuple[dict[str, Any], "dict[str, Any] | None"]
+from aegis_gym.pipeline.workers import Result, run_in_workers
 
 
 def sampled_episodes(plan: Sequence[EpisodeItem], per_scenario: int) -> set[tuple[str, int]]:
