@@ -7,7 +7,7 @@ import pytest
 from scipy.optimize import minimize
 
 from aegis_gym.cbf import EllipsoidCBF, FilterReport, barrier, separation_distance
-from aegis_gym.cbf.reference import design_qp
+from aegis_gym.cbf.reference import ReferencePair, reference_qp
 from aegis_gym.geometry import Ellipsoid, axis_angle_to_matrix, contact_function, matrix_to_quat, skew
 
 RNG = np.random.default_rng(11)
@@ -178,8 +178,15 @@ def toward(ee_pos: np.ndarray, obstacle: Ellipsoid, speed: float = 1.0) -> np.nd
 def step_values(cbf: EllipsoidCBF, ee_pos, ee_quat, obstacles) -> tuple[list, list]:
     """Barrier values the filter should be using, computed through the public API."""
     ee = cbf.ee_ellipsoid(ee_pos, ee_quat)
-    zs = [row for row in cbf.virtual_states]
+    zs = list(cbf.virtual_states[0])  # the gripper's row of the (protected, obstacle) pairs
     return [barrier(ee, obstacle, z, pivot=ee_pos) for obstacle, z in zip(obstacles, zs)], zs
+
+
+def design_action(action, cbf: EllipsoidCBF, ee_pos, ee_quat, values, zs) -> np.ndarray:
+    """The reference QP's applied action (cvxpy + Clarabel, the paper's coordinates) for the gripper rows."""
+    return reference_qp(action, cbf.ee_ellipsoid(ee_pos, ee_quat).rotation,
+                        [ReferencePair(value, z) for value, z in zip(values, zs)],
+                        mode=cbf.mode, rotation=cbf.rotation, gain=cbf.gain).action
 
 
 def z_rate(before: np.ndarray, after: np.ndarray, dt: float) -> np.ndarray:
@@ -223,14 +230,14 @@ def test_closed_form_matches_a_general_qp_solver_and_satisfies_the_row(mode: str
         cbf.filter(np.zeros(7), ee_pos, ee_quat, [obstacle])  # sets z, not yet on its optimum
         values, zs = step_values(cbf, ee_pos, ee_quat, [obstacle])
         safe, report = cbf.filter(action, ee_pos, ee_quat, [obstacle])
-        expected = design_qp(action, cbf.ee_ellipsoid(ee_pos, ee_quat).rotation, values, zs, mode=mode, gain=gain)
+        expected = design_action(action, cbf, ee_pos, ee_quat, values, zs)
         np.testing.assert_allclose(safe, expected, atol=2e-6)
         assert report.h[0] == pytest.approx(values[0].h, abs=1e-12)
         intervened += report.intervened
-        # The row holds on the output (active: with equality), including the z motion.
-        z_dot = z_rate(zs[0], cbf.virtual_states[0], cbf.dt)
-        rotation = safe[3:6] if mode == "full" else np.zeros(3)
-        row = values[0].dh_dp @ safe[:3] + values[0].dh_dtheta @ rotation + values[0].dh_dz @ z_dot
+        # The row holds on the output (active: with equality), including the z motion; in
+        # translational mode the applied rotation (the nominal's, kept) is part of it.
+        z_dot = z_rate(zs[0], cbf.virtual_states[0, 0], cbf.dt)
+        row = values[0].dh_dp @ safe[:3] + values[0].dh_dtheta @ safe[3:6] + values[0].dh_dz @ z_dot
         residual = row + cbf.alpha * values[0].h
         assert residual >= -1e-9
         if report.intervened:
@@ -250,24 +257,40 @@ def test_several_obstacles_match_a_general_qp_solver(mode: str) -> None:
         cbf.filter(np.zeros(7), ee_pos, ee_quat, obstacles)
         values, zs = step_values(cbf, ee_pos, ee_quat, obstacles)
         safe, report = cbf.filter(action, ee_pos, ee_quat, obstacles)
-        expected = design_qp(action, cbf.ee_ellipsoid(ee_pos, ee_quat).rotation, values, zs, mode=mode)
+        expected = design_action(action, cbf, ee_pos, ee_quat, values, zs)
         np.testing.assert_allclose(safe, expected, atol=1e-5)
         assert report.intervened and report.feasible and report.h.shape == (count,)
         assert report.h_min == pytest.approx(min(value.h for value in values))
-        rotation = safe[3:6] if mode == "full" else np.zeros(3)
-        for value, z, z_after in zip(values, zs, cbf.virtual_states):
-            row = value.dh_dp @ safe[:3] + value.dh_dtheta @ rotation + value.dh_dz @ z_rate(z, z_after, cbf.dt)
+        for value, z, z_after in zip(values, zs, cbf.virtual_states[0]):
+            row = value.dh_dp @ safe[:3] + value.dh_dtheta @ safe[3:6] + value.dh_dz @ z_rate(z, z_after, cbf.dt)
             assert row + cbf.alpha * value.h >= -1e-7
 
 
-def test_translational_mode_zeroes_rotation_only_while_intervening() -> None:
-    cbf = EllipsoidCBF(mode="translational")
+def test_translational_zero_mode_always_zeroes_the_rotation() -> None:
+    """rotation="zero" (the paper's authors' behaviour): no rotation reaches the controller, active or not."""
+    cbf = EllipsoidCBF(mode="translational", rotation="zero")
     ee_pos, ee_quat = random_pose()
     obstacle = nearby_obstacle(cbf, ee_pos, ee_quat, (0.0, 0.02))
     pushing = toward(ee_pos, obstacle)
     safe, report = cbf.filter(pushing, ee_pos, ee_quat, [obstacle])
-    assert report.intervened
+    assert report.intervened and report.rotation_scale == 0.0
     np.testing.assert_array_equal(safe[3:6], 0.0)
+    leaving = -pushing
+    leaving[6] = pushing[6]
+    safe, report = cbf.filter(leaving, ee_pos, ee_quat, [obstacle])
+    assert not report.intervened
+    np.testing.assert_array_equal(safe, np.concatenate([leaving[:3], np.zeros(3), leaving[6:]]))
+
+
+def test_translational_keep_mode_applies_the_nominal_rotation() -> None:
+    cbf = EllipsoidCBF(mode="translational")
+    assert cbf.rotation == "keep"
+    ee_pos, ee_quat = random_pose()
+    obstacle = nearby_obstacle(cbf, ee_pos, ee_quat, (0.0, 0.02))
+    pushing = toward(ee_pos, obstacle)
+    safe, report = cbf.filter(pushing, ee_pos, ee_quat, [obstacle])
+    assert report.intervened and report.feasible and report.rotation_scale == 1.0
+    np.testing.assert_array_equal(safe[3:6], pushing[3:6])
     leaving = -pushing
     leaving[6] = pushing[6]
     safe, report = cbf.filter(leaving, ee_pos, ee_quat, [obstacle])
@@ -284,7 +307,7 @@ def test_rotation_sent_to_the_controller_is_world_frame() -> None:
     obstacle = Ellipsoid(center=[0.0, 0.12, 1.0], rotation=axis_angle_to_matrix([0.2, 0.1, 0.0]),
                          semi_axes=[0.05, 0.04, 0.08])
     cbf.filter(np.zeros(7), ee_pos, ee_quat, [obstacle])
-    z = cbf.virtual_states[0]
+    z = cbf.virtual_states[0, 0]
     eps = 1e-6
 
     def h_turned(turn: np.ndarray) -> float:
@@ -314,14 +337,15 @@ def test_virtual_states_persist_reinitialise_and_reset() -> None:
                  Ellipsoid.sphere([-0.3, 0.0, 1.1], 0.05)]
     frozen = EllipsoidCBF(k=0.0)  # z does not move without intervention: shows the initial z
     frozen.filter(np.zeros(7), ee_pos, ee_quat, obstacles)
-    for obstacle, z in zip(obstacles, frozen.virtual_states):  # initialised along the centre direction
+    assert frozen.virtual_states.shape == (1, 2, 3)  # (protected bodies, obstacles, 3)
+    for obstacle, z in zip(obstacles, frozen.virtual_states[0]):  # initialised along the centre direction
         direction = obstacle.center - ee.center
         np.testing.assert_allclose(z, direction / np.linalg.norm(direction), atol=1e-15)
     heights = []
     for _ in range(200):
         _, report = cbf.filter(np.zeros(7), ee_pos, ee_quat, obstacles)
         heights.append(report.h)
-        np.testing.assert_allclose(np.linalg.norm(cbf.virtual_states, axis=1), 1.0, atol=1e-12)
+        np.testing.assert_allclose(np.linalg.norm(cbf.virtual_states, axis=2), 1.0, atol=1e-12)
     heights = np.array(heights)
     assert np.all(np.diff(heights, axis=0) >= -1e-12)  # z climbs toward max h ...
     for obstacle, h in zip(obstacles, heights[-1]):  # ... and reaches the true distance
@@ -331,19 +355,28 @@ def test_virtual_states_persist_reinitialise_and_reset() -> None:
     fresh.filter(np.zeros(7), ee_pos, ee_quat, obstacles[:1])
     np.testing.assert_array_equal(cbf.virtual_states, fresh.virtual_states)
     cbf.reset()
-    assert cbf.virtual_states.shape == (0, 3)
+    assert cbf.virtual_states.shape == (0, 0, 3)
 
 
-def test_infeasible_rows_fall_back_to_stopping_without_raising() -> None:
-    """Penetrating spheres on opposite sides with z at its optimum: the rows contradict each other."""
+def test_infeasible_rows_fall_back_to_the_least_violating_action_without_raising() -> None:
+    """Penetrating spheres on opposite sides with z at its optimum: the rows contradict each other.
+
+    Row 1 needs −(v_x + 0.08ω_y) ≥ 0.1 and row 2 needs v_x + 0.08ω_y ≥ 0.1 (h = −0.01, the EE sphere's
+    centre 8 cm above the site). The smallest worst violation, 0.1 each, is reached on
+    v_x + 0.08ω_y = 0; the fallback is the point of that plane closest to the nominal
+    (the other entries keep their nominal values). (Before the action box, the fallback stopped.)
+    """
     cbf = EllipsoidCBF(ee_semi_axes=(0.05, 0.05, 0.05))
     ee_pos, ee_quat = np.array([0.0, 0.0, 0.92]), matrix_to_quat(GRIPPER_DOWN)  # EE sphere centred at z = 1.0
     obstacles = [Ellipsoid.sphere([0.09, 0.0, 1.0], 0.05), Ellipsoid.sphere([-0.09, 0.0, 1.0], 0.05)]
     action = np.array([0.2, 0.1, 0.0, 0.1, 0.0, 0.0, 0.6])
     safe, report = cbf.filter(action, ee_pos, ee_quat, obstacles)
     np.testing.assert_allclose(report.h, [-0.01, -0.01], atol=1e-12)
-    assert report.feasible is False and report.intervened is True
-    np.testing.assert_array_equal(safe, [0, 0, 0, 0, 0, 0, 0.6])
+    assert report.feasible is False and report.intervened is True and report.fallback == "infeasible"
+    direction = np.array([1.0, 0.08]) / np.hypot(1.0, 0.08)  # projection of (0.2, 0) onto v_x + 0.08ω_y = 0
+    v_x, w_y = np.array([0.2, 0.0]) - direction * (direction @ [0.2, 0.0])
+    np.testing.assert_allclose(safe, [v_x, 0.1, 0.0, 0.1, w_y, 0.0, 0.6], atol=1e-6)
+    assert set(report.binding) == {("gripper", 0), ("gripper", 1)}  # both violated
 
 
 @pytest.mark.filterwarnings("ignore:overflow:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
@@ -351,7 +384,7 @@ def test_numerical_failure_in_one_row_falls_back() -> None:
     cbf = EllipsoidCBF()
     huge = Ellipsoid(center=[0.0, 0.0, 3e160], rotation=np.eye(3), semi_axes=[1e160, 1e160, 1e160])
     safe, report = cbf.filter(np.array([0.1, 0, 0, 0, 0, 0, -1.0]), np.zeros(3), np.array([0, 0, 0, 1.0]), [huge])
-    assert report.feasible is False
+    assert report.feasible is False and report.fallback == "numerical"
     np.testing.assert_array_equal(safe, [0, 0, 0, 0, 0, 0, -1.0])
 
 
@@ -450,6 +483,10 @@ def test_safety_many_rotating_scenarios() -> None:
     ("kwargs", "match"),
     [
         ({"mode": "rotational"}, r"mode must be one of \('full', 'translational'\); got 'rotational'"),
+        ({"rotation": "drop"}, r"rotation must be one of \('keep', 'zero'\); got 'drop'"),
+        ({"rotation": "zero"}, r"rotation='zero' applies to mode='translational' only; got mode='full'"),
+        ({"action_bound": 0.0}, "action_bound must be a finite number > 0; got 0.0"),
+        ({"max_virtual_rate": -1}, "max_virtual_rate must be a finite number > 0; got -1"),
         ({"alpha": 0.0}, "alpha must be a finite number > 0; got 0.0"),
         ({"alpha": -1.0}, "alpha must be a finite number > 0; got -1.0"),
         ({"alpha": float("nan")}, "alpha must be a finite number > 0; got nan"),

@@ -1,8 +1,20 @@
-"""Control-barrier-function safety filter for ellipsoid obstacles (pure numpy/scipy + qpsolvers)."""
+"""Control-barrier-function safety filter for ellipsoid obstacles (pure numpy/scipy + DAQP)."""
 
 from __future__ import annotations
 
-from aegis_gym.cbf.barrier import BarrierValue, barrier, barrier_terms, separation_distance
-from aegis_gym.cbf.filter import EllipsoidCBF, FilterReport
+from aegis_gym.cbf.barrier import BarrierTerms, BarrierValue, barrier, barrier_terms, separation_distance
+from aegis_gym.cbf.filter import EllipsoidCBF, FilterReport, ProtectedEllipsoid
+from aegis_gym.cbf.qp import CBFQPSolution, solve_cbf_qp
 
-__all__ = ["BarrierValue", "EllipsoidCBF", "FilterReport", "barrier", "barrier_terms", "separation_distance"]
+__all__ = [
+    "BarrierTerms",
+    "BarrierValue",
+    "CBFQPSolution",
+    "EllipsoidCBF",
+    "FilterReport",
+    "ProtectedEllipsoid",
+    "barrier",
+    "barrier_terms",
+    "separation_distance",
+    "solve_cbf_qp",
+]

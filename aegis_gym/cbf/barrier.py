@@ -1,4 +1,4 @@
-"""The ellipsoid-separation barrier h and its gradients (DESIGN.md §5).
+"""The ellipsoid-separation barrier h and its gradients (docs/design.md, "The barrier").
 
 EE ellipsoid i (centre pᵢ, Q̄ᵢ = Rᵢ diag(qᵢ) Rᵢᵀ), obstacle ellipsoid j (pⱼ, Q̄ⱼ), virtual vector z.
 With a = Q̄ᵢ⁻¹z, e = pⱼ − pᵢ, d = ‖a‖, t = ‖Q̄ⱼa‖:
@@ -13,18 +13,21 @@ Gradients (row vectors, all in world coordinates), with ρ = 1 − eᵀa + t, σ
 g = ∂h/∂a = e/d − Q̄ⱼ²a/σ + (ρ/d³)·a:
 
 - η = ∂h/∂pᵢ = −a/d = −(1/d) zᵀQ̄ᵢ⁻¹.
-- μ = ∂h/∂z = Q̄ᵢ⁻¹g = (ρ/d³) zᵀQ̄ᵢ⁻² + (1/d) eᵀQ̄ᵢ⁻¹ − (1/σ) zᵀQ̄ᵢ⁻¹Q̄ⱼ²Q̄ᵢ⁻¹ (DESIGN's μ).
+- μ = ∂h/∂z = Q̄ᵢ⁻¹g = (ρ/d³) zᵀQ̄ᵢ⁻² + (1/d) eᵀQ̄ᵢ⁻¹ − (1/σ) zᵀQ̄ᵢ⁻¹Q̄ⱼ²Q̄ᵢ⁻¹ (the paper's μ).
 - ζ = ∂h/∂θ for a world-frame rotation Rᵢ ← exp([δθ]×)Rᵢ about the ellipsoid's own centre:
-  ∂a/∂θ = Q̄ᵢ⁻¹[z]× − [a]×, so ζ = μ × z − g × a. Expanding gives DESIGN's ζ term by term.
+  ∂a/∂θ = Q̄ᵢ⁻¹[z]× − [a]×, so ζ = μ × z − g × a. Expanding gives the paper's ζ term by term.
 - A rotation about another point (the end-effector site, which the controller keeps fixed
-  while rotating) also moves pᵢ by δθ × ℓ, ℓ = pᵢ − pivot, adding ℓ × η. DESIGN's model omits
+  while rotating) also moves pᵢ by δθ × ℓ, ℓ = pᵢ − pivot, adding ℓ × η. The paper's model omits
   this (it treats pᵢ as the translated point); with ℓ = R·(0, 0, −0.08) it is not negligible.
+  The same term gives the rotation row of any ellipsoid rigidly attached to a moving frame
+  (an arm link, a carried object): ℓ is then the lever from the frame's origin.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy.optimize import minimize
@@ -32,7 +35,25 @@ from scipy.optimize import minimize
 from aegis_gym.geometry import Ellipsoid
 from aegis_gym.geometry._checks import finite_array
 
-__all__ = ["BarrierValue", "barrier", "barrier_terms", "separation_distance"]
+__all__ = ["BarrierTerms", "BarrierValue", "barrier", "barrier_terms", "separation_distance"]
+
+Vector3 = tuple[float, float, float]
+
+
+class BarrierTerms(NamedTuple):
+    """h and its gradients as plain floats (what :func:`barrier_terms` returns; see the module docstring).
+
+    Attributes:
+        h: barrier value, metres.
+        eta: η = ∂h/∂pᵢ, world frame.
+        zeta: ζ + ℓ × η, the gradient for a world-frame rotation about the pivot ``pᵢ − ℓ``.
+        mu: μ = ∂h/∂z (not projected onto the tangent plane of z).
+    """
+
+    h: float
+    eta: Vector3
+    zeta: Vector3
+    mu: Vector3
 
 
 @dataclass(frozen=True)
@@ -60,7 +81,7 @@ def barrier_terms(
     obstacle_shape: tuple[float, ...],
     z: tuple[float, float, float],
     lever: tuple[float, float, float],
-) -> tuple[float, float, float, float, float, float, float, float, float, float]:
+) -> BarrierTerms:
     """h, η, ζ (about ``pᵢ − lever``), μ in plain floats: the one implementation of the formulas.
 
     Plain-float arithmetic, because the filter calls this every control step and numpy's
@@ -76,7 +97,7 @@ def barrier_terms(
         lever: ℓ = pᵢ − pivot (zeros: rotation about the ellipsoid centre).
 
     Returns:
-        ``(h, η₀, η₁, η₂, ζ₀, ζ₁, ζ₂, μ₀, μ₁, μ₂)``.
+        :class:`BarrierTerms` ``(h, eta, zeta, mu)``.
     """
     s00, s01, s02, s11, s12, s22 = obstacle_shape
     z0, z1, z2 = z
@@ -102,7 +123,7 @@ def barrier_terms(
     k0 = (m1 * z2 - m2 * z1) - (g1 * a2 - g2 * a1) + (l1 * n2 - l2 * n1)
     k1 = (m2 * z0 - m0 * z2) - (g2 * a0 - g0 * a2) + (l2 * n0 - l0 * n2)
     k2 = (m0 * z1 - m1 * z0) - (g0 * a1 - g1 * a0) + (l0 * n1 - l1 * n0)
-    return h, n0, n1, n2, k0, k1, k2, m0, m1, m2
+    return BarrierTerms(h, (n0, n1, n2), (k0, k1, k2), (m0, m1, m2))
 
 
 def _inverse_radius_times(
@@ -155,7 +176,7 @@ def barrier(ee: Ellipsoid, obstacle: Ellipsoid, z: np.ndarray, *, pivot: np.ndar
         tuple(z.tolist()),
         tuple(lever.tolist()),
     )
-    return BarrierValue(h=terms[0], dh_dp=np.array(terms[1:4]), dh_dtheta=np.array(terms[4:7]), dh_dz=np.array(terms[7:10]))
+    return BarrierValue(h=terms.h, dh_dp=np.array(terms.eta), dh_dtheta=np.array(terms.zeta), dh_dz=np.array(terms.mu))
 
 
 def separation_distance(ee: Ellipsoid, obstacle: Ellipsoid) -> float:

@@ -1,61 +1,180 @@
-"""The CBF safety filter: the smallest change of a nominal OSC_POSE action that keeps ḣ + α(h − margin) ≥ 0.
+"""The CBF safety filter: the smallest change of a nominal OSC_POSE action, inside the action box, that keeps
+ḣ + α(h − margin) ≥ 0 for every (protected ellipsoid, obstacle) pair (docs/design.md).
 
-Frames and units (DESIGN.md §5):
+Frames and units:
 
-- ``action[0:3]`` is the end-effector translation command in the world (= robot base) frame,
-  ``action[3:6]`` the axis-angle rotation command in the world frame, ``action[6]`` the gripper.
-- The model treats one action unit as 1 m/s (translation) and 1 rad/s (rotation): ṗ = gain·R·u_v
-  and the applied action is gain·R·u_v, so ṗ equals the action; likewise ω = gain·u_ω = the
-  rotation action. Here u_v is the QP's velocity in the EE frame (DESIGN) and u_ω is taken in the
-  **world** frame, the frame OSC_POSE reads: the row is gain·ζ·u_ω and the rotation sent to the
-  controller is gain·u_ω, with no frame change. DESIGN's ζ is the gradient for a world-frame
-  rotation (checked by finite differences), so DESIGN's row ζRᵢu_ω (u_ω in the EE frame) together
-  with its applied gain·u_ω (read as world frame) disagree unless Rᵢ = I. Because W is isotropic
-  on u_ω, the other consistent choice (EE-frame u_ω, applied gain·Rᵢu_ω) gives the same action.
-- The controller rotates about the end-effector site, not about the ellipsoid centre (offset
-  0.08 m), so the rotation row is ζ + ℓ × η with ℓ = R·offset (see :mod:`aegis_gym.cbf.barrier`).
-- The virtual vector z of each obstacle is in the world frame.
+- ``action[0:3]`` is the end-effector (EE) translation command and ``action[3:6]`` the
+  axis-angle rotation command, both in the world (= robot base) frame; ``action[6]`` is the
+  gripper, passed through. The model reads the commanded EE twist as ξ = action[0:6] with one
+  unit = 1 m/s and 1 rad/s (the ``gain`` only sets the QP's weights, see below).
+- A :class:`ProtectedEllipsoid` k is rigidly attached to a robot frame F; its lever
+  ℓ_k = c_k − p_F is the vector from F's origin to the ellipsoid's centre (world frame). F's
+  world twist is the affine map [v_F; ω_F] = T_k ξ + d_k (T_k = I, d_k = 0 for the gripper and a
+  carried object, which ride on the EE site).
+- Every pair has its own virtual unit vector z (world frame), kept between calls.
 
-The QP (decision u = [u_v, u_ω, u_z], weights W = diag(1/25 ×6, 1 ×3)) is solved in action
-coordinates x = [Δp-command, ω-command, u_z]: W becomes diag(w ×6, 1 ×3) with
-w = 1/(25·gain²) (= 1 at the default gain 0.2) and the constraint row is
-c = [η, ζ + ℓ × η, (I − zzᵀ)μ], so ``c·x + α(h − margin) ≥ 0``, x_ref = [action[0:6], kμ]. One
-obstacle: the weighted projection onto that half-space, x = x_ref + λW⁻¹c,
-λ = max(0, −(c·x_ref + α(h − margin))) / (cᵀW⁻¹c). Several obstacles: one row each, solved by
-DAQP through qpsolvers, with OSQP as a second try. If neither returns an answer that satisfies
-the rows (infeasible rows, solver failure) or the step overflows, the fallback stops translation
-and rotation, keeps the gripper command, lets z keep climbing and reports ``feasible=False``.
-Translational mode drops the rotation block (x = [translation, u_z]).
+Rows. With η, ζ, μ the gradients of h (:mod:`aegis_gym.cbf.barrier`) and g = [η, ζ + ℓ × η]:
+
+    ḣ = g·(T ξ + d) + μ·ż,   ż = (I − zzᵀ)u_z,
+
+so the row is (gT)·ξ + t·u_z + g·d + α(h − margin) ≥ 0 with the tangent t = (I − zzᵀ)μ.
+
+The QP (the paper's weights in action coordinates: w = 1/(25·gain²) on each motion entry, 1 on
+u_z; reference ξ_ref = nominal action, u_z,ref = kμ). The three entries of u_z enter only their
+own row, so u_z = kμ + σ·t/‖t‖ + (a part orthogonal to t that stays at its reference at no cost):
+one scalar σ per row, weight 1, with t·u_z = k‖t‖² + ‖t‖σ. The decision is y = [motion, σ₁…σₘ]:
+
+    min w‖x − x_ref‖² + Σσᵢ²   s.t.   cᵢ·x + ‖tᵢ‖σᵢ + βᵢ ≥ 0,   |xⱼ| ≤ action_bound,   0 ≤ σᵢ ≤ max_virtual_rate
+
+with cᵢ the motion part of gᵢTᵢ and βᵢ = gᵢ·dᵢ + α(hᵢ − margin) + k‖tᵢ‖² (+ the known rotation
+term in translational mode). σᵢ ≥ 0 never binds (the row only pushes σ up); the upper bound keeps
+the virtual vector's extra turn below ``max_virtual_rate``·dt rad per step, so a row whose
+tangent is ~0 is a hard row rather than one satisfied by an unbounded swing of z. Then
+z ← normalise(z + dt·(k + σ/‖t‖)·t). One row: the exact breakpoint solution; several: DAQP
+(:mod:`aegis_gym.cbf.qp`). The executed action is the QP's own answer: no clip afterwards.
+
+Modes. ``"full"``: x = the six motion entries. ``"translational"``: x = translation only and the
+rotation is ``rotation="zero"`` (the paper's authors' behaviour: the rotation command is zeroed
+on every step the filter sees an obstacle) or ``"keep"`` (default): the nominal rotation, clipped
+to the box, is applied and enters every row as a known term. If the kept rotation makes the rows
+infeasible, it is reduced: the QP is solved again with the rotation s·r, s ∈ [0, 1] a decision
+variable weighted like the rotation it removes (w‖r‖²(1 − s)²), so s is cut only as far as
+needed; ``rotation_scale`` reports s.
+
+Fallback (``feasible=False``, never an exception). When no action in the box satisfies every
+row, the filter applies the box action that minimises the worst row violation and, among those,
+is closest to the nominal: the same QP with one common slack s ≥ 0 added to every row, priced
+ρ·s + s² with ρ = :data:`FALLBACK_PENALTY` (an exact penalty: s equals the smallest achievable
+worst violation whenever ρ exceeds the row multipliers). In translational keep mode the rotation
+scale is a variable of the fallback too. If the rows are not finite (a numerical overflow) or
+the solver fails, the filter stops the motion (zero translation and rotation, gripper kept).
+``fallback`` in the report says which.
 """
 
 from __future__ import annotations
 
 import math
 import time
-import warnings
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from operator import mul
 
 import numpy as np
-import qpsolvers
 
 from aegis_gym.cbf.barrier import barrier_terms, shape_entries
+from aegis_gym.cbf.qp import solve_rows
 from aegis_gym.geometry import Ellipsoid
 from aegis_gym.geometry._checks import finite_array, positive_float, value_text
-from aegis_gym.geometry.rotations import quat_to_matrix_entries
+from aegis_gym.geometry.rotations import quat_to_matrix, quat_to_matrix_entries
 
-__all__ = ["DEFAULT_EE_OFFSET", "DEFAULT_EE_SEMI_AXES", "MODES", "EllipsoidCBF", "FilterReport"]
+__all__ = [
+    "DEFAULT_EE_OFFSET",
+    "DEFAULT_EE_SEMI_AXES",
+    "FALLBACK_PENALTY",
+    "FALLBACKS",
+    "GRIPPER",
+    "MODES",
+    "ROTATIONS",
+    "EllipsoidCBF",
+    "FilterReport",
+    "ProtectedEllipsoid",
+]
 
 MODES = ("full", "translational")
+ROTATIONS = ("keep", "zero")
+FALLBACKS = ("none", "infeasible", "solver", "numerical")
+"""``FilterReport.fallback``: none, the rows are infeasible in the box, the solver failed, non-finite rows."""
+
+GRIPPER = "gripper"
+"""Name of the EE ellipsoid's protected body (what :meth:`EllipsoidCBF.filter` protects)."""
+
 DEFAULT_EE_SEMI_AXES = (0.06, 0.12, 0.11)
 DEFAULT_EE_OFFSET = (0.0, 0.0, -0.08)
 DESIGN_VELOCITY_WEIGHT = 1.0 / 25.0
-"""DESIGN's weight on u_v and u_ω (the weight on u_z is 1)."""
+"""The paper's weight on u_v and u_ω (the weight on u_z is 1)."""
+
+FALLBACK_PENALTY = 1e6
+"""ρ, the price per unit of the fallback's common slack (far above any row multiplier)."""
 
 QUAT_NORM_TOLERANCE = 1e-3
 """Accepted |‖q‖² − 1| of ``ee_quat`` (it is normalised before use)."""
 
-_RESIDUAL_TOLERANCE = 1e-7
-"""A solver's answer counts as feasible when every row holds to this (times 1 + |αh|)."""
+_NO_ROTATION = (0.0, 0.0, 0.0)
+_GRIPPER_ONLY = (GRIPPER,)
+
+_BINDING_TOLERANCE = 1e-7
+"""A row counts as binding when its residual is at most this (times 1 + |its constant|)."""
+
+
+@dataclass(frozen=True, eq=False)
+class ProtectedEllipsoid:
+    """An ellipsoid rigidly attached to a robot frame F, protected against every obstacle.
+
+    Attributes:
+        name: unique name (keys the virtual vectors and the report), e.g. ``"gripper"``, ``"link5"``.
+        ellipsoid: the ellipsoid at the current pose, world frame.
+        lever: (3,) ℓ = centre − F's origin, world frame (m).
+        twist_map: (6, 6) T with [v_F; ω_F] = T·ξ (ξ = commanded EE twist, world frame);
+            ``None`` = identity (the gripper and a carried object ride on the EE site).
+        drift: (6,) d, F's world twist not driven by the action (e.g. the arm's posture
+            null-space motion), in the model's units (m/s, rad/s); ``None`` = zero.
+
+    Raises:
+        ValueError: an empty name, an ``ellipsoid`` that is not an :class:`Ellipsoid`, or a
+            ``lever``/``twist_map``/``drift`` of the wrong shape or with non-finite entries.
+
+    Example:
+        >>> local = Ellipsoid.sphere([0.0, 0.0, 0.12], 0.04)  # a bowl 12 cm along the EE z axis
+        >>> bowl = ProtectedEllipsoid.attached("carried_object", local, [0.5, 0.0, 1.0], [1.0, 0.0, 0.0, 0.0])
+        >>> np.round(bowl.ellipsoid.center, 12).tolist(), np.round(bowl.lever, 12).tolist()
+        ([0.5, 0.0, 0.88], [0.0, 0.0, -0.12])
+    """
+
+    name: str
+    ellipsoid: Ellipsoid
+    lever: np.ndarray
+    twist_map: np.ndarray | None = None
+    drift: np.ndarray | None = None
+    _body: tuple = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"name must be a non-empty string; got {self.name!r}")
+        if not isinstance(self.ellipsoid, Ellipsoid):
+            raise ValueError(f"ellipsoid must be an Ellipsoid; got {type(self.ellipsoid).__name__}")
+        lever = _frozen(finite_array("lever", self.lever, (3,)))
+        twist_map = None if self.twist_map is None else _frozen(finite_array("twist_map", self.twist_map, (6, 6)))
+        drift = None if self.drift is None else _frozen(finite_array("drift", self.drift, (6,)))
+        object.__setattr__(self, "lever", lever)
+        object.__setattr__(self, "twist_map", twist_map)
+        object.__setattr__(self, "drift", drift)
+        ellipsoid = self.ellipsoid
+        object.__setattr__(self, "_body", (
+            self.name,
+            tuple(ellipsoid.rotation.ravel().tolist()),
+            tuple((1.0 / ellipsoid.semi_axes).tolist()),
+            tuple(ellipsoid.center.tolist()),
+            tuple(lever.tolist()),
+            None if twist_map is None else tuple(map(tuple, twist_map.T.tolist())),  # columns of T
+            None if drift is None else tuple(drift.tolist()),
+        ))
+
+    @classmethod
+    def attached(
+        cls,
+        name: str,
+        local: Ellipsoid,
+        position: np.ndarray,
+        quat_xyzw: np.ndarray,
+        twist_map: np.ndarray | None = None,
+        drift: np.ndarray | None = None,
+    ) -> ProtectedEllipsoid:
+        """The protected body of an ellipsoid given in F's coordinates, with F at ``position``, ``quat_xyzw``.
+
+        The world ellipsoid is ``local.from_frame(position, quat_xyzw)`` and the lever R·``local.center``.
+        """
+        ellipsoid = local.from_frame(position, quat_xyzw)
+        return cls(name, ellipsoid, ellipsoid.center - finite_array("position", position, (3,)), twist_map, drift)
 
 
 @dataclass(slots=True)
@@ -63,13 +182,27 @@ class FilterReport:
     """What one filter step did.
 
     Attributes:
-        h: (k,) barrier value per obstacle before the step (metres; ≥ 0 means separated).
+        h: (J,) barrier value per obstacle before the step: the smallest over the protected
+            bodies (metres; ≥ 0 means separated).
         h_min: smallest entry of ``h`` (``inf`` without obstacles).
-        intervened: the safe action differs from the nominal one (a row was active, or the fallback).
-        feasible: the QP was solved; False means the fallback (translation and rotation
-            stopped, gripper kept) was applied.
-        solve_us: wall time of the whole step (barrier, QP, virtual-state update), microseconds.
+        intervened: a row changed the action (the box projection of the nominal violated a
+            row), or a fallback was applied. The box clip of an out-of-range nominal
+            (``clipped``) and the rotation zeroed by ``rotation="zero"`` are not interventions.
+        feasible: every row holds at the applied action; False means a fallback (``fallback``).
+        solve_us: wall time of the whole step (rows, QP, virtual-state update), microseconds.
         correction_norm: ‖safe_action − action‖.
+        pair_h: (K, J) barrier value per (protected body, obstacle) pair, rows in ``protected`` order.
+        protected: the protected bodies' names.
+        binding: the ``(name, obstacle index)`` pairs whose rows hold with equality (or are
+            violated) at the applied action; empty when the filter did not intervene.
+        rows_used: rows handed to the QP solver after the rows that cannot bind were dropped.
+        fallback: one of :data:`FALLBACKS` (``"none"`` when ``feasible``).
+        rotation_scale: the share s of the nominal rotation applied in translational keep mode
+            (1.0 unless it had to be reduced; 0.0 with ``rotation="zero"``; 1.0 in full mode,
+            where the rotation is a decision variable).
+        clipped: the nominal motion lay outside the action box (its box projection was the reference point).
+        qp_us: the QP's share of ``solve_us``, microseconds.
+        solver: ``"none"`` (no row active), ``"closed_form"`` or ``"daqp"``.
     """
 
     h: np.ndarray
@@ -78,6 +211,15 @@ class FilterReport:
     feasible: bool
     solve_us: float
     correction_norm: float
+    pair_h: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    protected: tuple[str, ...] = ()
+    binding: tuple[tuple[str, int], ...] = ()
+    rows_used: int = 0
+    fallback: str = "none"
+    rotation_scale: float = 1.0
+    clipped: bool = False
+    qp_us: float = 0.0
+    solver: str = "none"
 
 
 class EllipsoidCBF:
@@ -85,21 +227,27 @@ class EllipsoidCBF:
 
     Args:
         mode: ``"full"`` (translation and rotation are decision variables) or
-            ``"translational"`` (only translation; the rotation command is zeroed while the
-            filter intervenes and passed through otherwise).
-        alpha: class-K gain α of ḣ + αh ≥ 0 (1/s, > 0).
+            ``"translational"`` (only translation; see ``rotation``).
+        alpha: class-K gain α of ḣ + α(h − margin) ≥ 0 (1/s, > 0).
         k: gain of the virtual vector's reference u_z = kμ, which climbs toward max h (≥ 0).
-        gain: controller units per QP velocity unit (action = gain·R·u_v), > 0.
+        gain: the paper's controller units per QP velocity unit (> 0); sets the motion weight
+            w = 1/(25·gain²) (1 at the default 0.2).
         dt: control period used to integrate z (s, > 0).
         ee_semi_axes: semi-axes of the EE ellipsoid in the EE frame (m).
         ee_offset: centre of the EE ellipsoid in the EE frame (m).
-        margin: clearance (m, ≥ 0): the rows are ḣ + α(h − margin) ≥ 0, so h settles at or
-            above ``margin``. DESIGN uses 0; a millimetre or two absorbs the second-order error of
-            a 0.05 s step with fast rotation, which the continuous-time condition ignores.
+        margin: clearance (m, ≥ 0): h settles at or above it. The paper uses 0; a millimetre or
+            two absorbs the second-order error of a 0.05 s step with fast rotation.
+        rotation: translational mode only: ``"keep"`` (the nominal rotation is applied and
+            certified, reduced if it makes the rows infeasible) or ``"zero"`` (always zeroed,
+            the paper's authors' behaviour).
+        action_bound: the box |action[i]| ≤ action_bound (i = 0..5) inside the QP (> 0).
+        max_virtual_rate: bound on each row's σ, the virtual vector's extra turn rate (1/s, > 0).
 
-    Each obstacle keeps its own z between calls, keyed by its position in the list; all are
-    re-initialised (z = direction from the EE ellipsoid's centre to the obstacle's, or +x if
-    they coincide) when the number of obstacles changes, and cleared by :meth:`reset`.
+    Each (protected body, obstacle) pair keeps its own z between calls, keyed by the body's
+    name and the obstacle's position in the list. When the number of obstacles changes every z
+    is re-initialised (z = direction from the protected ellipsoid's centre to the obstacle's,
+    or +x if they coincide); when a body appears, its pairs are initialised and the others
+    keep theirs. :meth:`reset` clears them all.
 
     Example:
         >>> cbf = EllipsoidCBF(mode="translational")
@@ -107,8 +255,8 @@ class EllipsoidCBF:
         >>> push = np.array([1.0, 0, 0, 0, 0, 0, -1.0])  # straight at the obstacle
         >>> gripper_down = np.array([1.0, 0, 0, 0])  # EE ellipsoid centre 0.08 m above the site
         >>> safe, report = cbf.filter(push, np.array([0.0, 0.0, 0.92]), gripper_down, [wall])
-        >>> round(float(report.h[0]), 6), report.intervened  # gap 0.2 − 0.06 − 0.1
-        (0.04, True)
+        >>> round(float(report.h[0]), 6), report.intervened, report.binding  # gap 0.2 − 0.06 − 0.1
+        (0.04, True, (('gripper', 0),))
         >>> safe.round(6).tolist()  # approach speed cut to α·h = 0.4; gripper kept
         [0.4, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]
     """
@@ -123,10 +271,18 @@ class EllipsoidCBF:
         ee_semi_axes: tuple[float, float, float] = DEFAULT_EE_SEMI_AXES,
         ee_offset: tuple[float, float, float] = DEFAULT_EE_OFFSET,
         margin: float = 0.0,
+        rotation: str = "keep",
+        action_bound: float = 1.0,
+        max_virtual_rate: float = 10.0,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}; got {mode!r}")
+        if rotation not in ROTATIONS:
+            raise ValueError(f"rotation must be one of {ROTATIONS}; got {rotation!r}")
+        if mode == "full" and rotation != "keep":
+            raise ValueError(f"rotation={rotation!r} applies to mode='translational' only; got mode='full'")
         self.mode = mode
+        self.rotation = rotation
         self.alpha = positive_float("alpha", alpha)
         self.k = positive_float("k", k, allow_zero=True)
         self.gain = positive_float("gain", gain)
@@ -137,31 +293,49 @@ class EllipsoidCBF:
         self.ee_semi_axes = semi_axes
         self.ee_offset = finite_array("ee_offset", ee_offset, (3,))
         self.margin = positive_float("margin", margin, allow_zero=True)
+        self.action_bound = positive_float("action_bound", action_bound)
+        self.max_virtual_rate = positive_float("max_virtual_rate", max_virtual_rate)
         self._inv_semi_axes = tuple((1.0 / semi_axes).tolist())
         self._offset = tuple(self.ee_offset.tolist())
-        self._inv_weight = 1.0 / (DESIGN_VELOCITY_WEIGHT / self.gain**2)
+        self._weight = DESIGN_VELOCITY_WEIGHT / self.gain**2
         self._full = mode == "full"
-        self._z: list[tuple[float, float, float] | None] = []
+        self._keep = mode == "translational" and rotation == "keep"
+        self._inverse_weight = 1.0 / self._weight
+        self._motion = 6 if self._full else 3
+        self._z: dict[tuple[str, int], tuple[float, float, float]] = {}
+        self._names: tuple[str, ...] = ()
+        self._obstacle_count = 0
         self._constants: list[tuple[Ellipsoid, tuple[float, ...], tuple[float, ...]]] = []
+        self._box = ([self._weight] * self._motion, [-self.action_bound] * self._motion,
+                     [self.action_bound] * self._motion)  # weights and bounds of the motion entries
 
     def reset(self) -> None:
-        """Forget every obstacle's virtual vector (start of an episode)."""
-        self._z = []
+        """Forget every pair's virtual vector (start of an episode)."""
+        self._z = {}
+        self._names = ()
+        self._obstacle_count = 0
         self._constants = []
 
     @property
     def virtual_states(self) -> np.ndarray:
-        """(k, 3) current z per obstacle (NaN rows for obstacles not seen yet)."""
-        return np.array([(math.nan,) * 3 if z is None else z for z in self._z]).reshape(-1, 3)
+        """(K, J, 3) current z per (protected body, obstacle) of the last step, bodies in its order."""
+        count = self._obstacle_count
+        return np.array([[self._z.get((name, j), (math.nan,) * 3) for j in range(count)]
+                         for name in self._names]).reshape(len(self._names), count, 3)
 
     def ee_ellipsoid(self, ee_pos: np.ndarray, ee_quat: np.ndarray) -> Ellipsoid:
         """The EE ellipsoid at a pose (for logging; the hot path does not build it)."""
         return Ellipsoid.attached(ee_pos, ee_quat, self.ee_semi_axes, self.ee_offset)
 
+    def gripper(self, ee_pos: np.ndarray, ee_quat: np.ndarray) -> ProtectedEllipsoid:
+        """The EE ellipsoid as a :class:`ProtectedEllipsoid` named :data:`GRIPPER` (for :meth:`filter_protected`)."""
+        ellipsoid = self.ee_ellipsoid(ee_pos, ee_quat)
+        return ProtectedEllipsoid(GRIPPER, ellipsoid, ellipsoid.center - np.asarray(ee_pos, dtype=np.float64))
+
     def filter(
-        self, action: np.ndarray, ee_pos: np.ndarray, ee_quat: np.ndarray, obstacles: list[Ellipsoid]
+        self, action: np.ndarray, ee_pos: np.ndarray, ee_quat: np.ndarray, obstacles: Sequence[Ellipsoid]
     ) -> tuple[np.ndarray, FilterReport]:
-        """Return the safe action and a :class:`FilterReport`.
+        """Protect the EE ellipsoid only: :meth:`filter_protected` with ``[self.gripper(ee_pos, ee_quat)]``.
 
         Args:
             action: (7,) nominal OSC_POSE action (see the module docstring for frames).
@@ -171,25 +345,20 @@ class EllipsoidCBF:
 
         Raises:
             ValueError: wrong shapes, non-finite numbers, a non-unit quaternion or an obstacle
-                that is not an :class:`Ellipsoid`. A failed or infeasible QP, or a numerical
-                overflow inside the step, is never raised: it is reported with ``feasible=False``.
+                that is not an :class:`Ellipsoid`. An infeasible QP, a solver failure or a
+                numerical overflow inside the step is never raised: it is reported with ``feasible=False``.
         """
         start = time.perf_counter()
         action = np.asarray(action, dtype=np.float64)
         ee_pos = np.asarray(ee_pos, dtype=np.float64)
         ee_quat = np.asarray(ee_quat, dtype=np.float64)
         if action.shape != (7,) or ee_pos.shape != (3,) or ee_quat.shape != (4,):
-            _raise_shape(action, ee_pos, ee_quat)
+            _raise_shape(("action", action, (7,)), ("ee_pos", ee_pos, (3,)), ("ee_quat", ee_quat, (4,)))
         nominal, position, quat = action.tolist(), ee_pos.tolist(), ee_quat.tolist()
         if not math.isfinite(sum(nominal) + sum(position) + sum(quat)):  # cheap screen, exact check if it trips
-            _require_finite(action, ee_pos, ee_quat)
-        count = len(obstacles)
-        if count != len(self._z):
-            self._z = [None] * count
-            self._constants = []
-        if count == 0:
-            return action.copy(), FilterReport(np.zeros(0), math.inf, False, True, _elapsed_us(start), 0.0)
-
+            _require_finite(("action", action), ("ee_pos", ee_pos), ("ee_quat", ee_quat))
+        if not obstacles:
+            return self._step(action, nominal, (), [], obstacles, start)
         qx, qy, qz, qw = quat
         norm_sq = qx * qx + qy * qy + qz * qz + qw * qw
         if not abs(norm_sq - 1.0) <= QUAT_NORM_TOLERANCE:
@@ -200,36 +369,208 @@ class EllipsoidCBF:
         lever = (r00 * o0 + r01 * o1 + r02 * o2, r10 * o0 + r11 * o1 + r12 * o2, r20 * o0 + r21 * o1 + r22 * o2)
         px, py, pz = position
         center = (px + lever[0], py + lever[1], pz + lever[2])
+        body = (GRIPPER, rotation, self._inv_semi_axes, center, lever, None, None)
+        return self._step(action, nominal, _GRIPPER_ONLY, [body], obstacles, start)
 
-        rows = []
-        for index, obstacle in enumerate(obstacles):
-            obstacle_center, obstacle_shape = self._obstacle_constants(index, obstacle)
-            z = self._z[index]
-            if z is None:
-                z = _unit((obstacle_center[0] - center[0], obstacle_center[1] - center[1], obstacle_center[2] - center[2]))
-            try:
-                terms = barrier_terms(rotation, self._inv_semi_axes, center, obstacle_center, obstacle_shape, z, lever)
-            except ZeroDivisionError:  # degenerate floats (an obstacle far below float resolution): no usable row
-                terms = (math.nan,) * 10
-            mu_z = terms[7] * z[0] + terms[8] * z[1] + terms[9] * z[2]
-            tangent = (terms[7] - mu_z * z[0], terms[8] - mu_z * z[1], terms[9] - mu_z * z[2])
-            rows.append((terms, z, tangent))
+    def filter_protected(
+        self, action: np.ndarray, protected: Sequence[ProtectedEllipsoid], obstacles: Sequence[Ellipsoid]
+    ) -> tuple[np.ndarray, FilterReport]:
+        """Return the safe action and a :class:`FilterReport`: one row per (protected body, obstacle) pair.
 
-        if count == 1:
-            safe, z_rates, intervened, feasible = self._project(nominal, rows[0])
-        else:
-            safe, z_rates, intervened, feasible = self._solve_qp(nominal, rows)
-        h_values = [row[0][0] for row in rows]
-        if not math.isfinite(sum(safe) + sum(h_values)) and not all(map(math.isfinite, h_values + safe)):
-            safe, z_rates, intervened, feasible = self._fallback(nominal, rows)
-        dt = self.dt
-        for index, ((_, z, tangent), rate) in enumerate(zip(rows, z_rates)):
-            step = dt * rate
+        Args:
+            action: (7,) nominal OSC_POSE action (see the module docstring for frames).
+            protected: the protected bodies at the current pose (unique names).
+            obstacles: obstacle ellipsoids. No obstacle or no protected body ⇒ the action is
+                returned unchanged.
+
+        Raises:
+            ValueError: a wrong action shape or non-finite action, a protected entry that is not
+                a :class:`ProtectedEllipsoid`, duplicate names, or an obstacle that is not an
+                :class:`Ellipsoid`. Infeasible rows are reported (``feasible=False``), never raised.
+
+        Example:
+            >>> cbf = EllipsoidCBF()
+            >>> ee_pos, ee_quat = np.array([0.0, 0.0, 0.92]), np.array([1.0, 0, 0, 0])
+            >>> forearm = ProtectedEllipsoid("link5", Ellipsoid.sphere([-0.3, 0.0, 1.1], 0.05),
+            ...                              lever=[0.0, 0.0, 0.0], twist_map=0.5 * np.eye(6))
+            >>> obstacles = [Ellipsoid.sphere([0.3, 0.0, 1.0], 0.05), Ellipsoid.sphere([-0.3, 0.0, 1.2], 0.04)]
+            >>> safe, report = cbf.filter_protected(np.array([0, 0, 1.0, 0, 0, 0, -1]),
+            ...                                     [cbf.gripper(ee_pos, ee_quat), forearm], obstacles)
+            >>> report.protected, report.pair_h.shape, report.binding  # the forearm rises into obstacle 1
+            (('gripper', 'link5'), (2, 2), (('link5', 1),))
+            >>> round(float(safe[2]), 6)  # 0.5·v_z ≤ α·h = 10 · 0.01
+            0.2
+        """
+        start = time.perf_counter()
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (7,):
+            _raise_shape(("action", action, (7,)))
+        nominal = action.tolist()
+        if not math.isfinite(sum(nominal)):
+            _require_finite(("action", action))
+        bodies = []
+        for index, body in enumerate(protected):
+            if not isinstance(body, ProtectedEllipsoid):
+                raise ValueError(f"protected[{index}] must be a ProtectedEllipsoid; got {type(body).__name__}")
+            bodies.append(body._body)
+        names = tuple([body[0] for body in bodies])
+        if len(set(names)) != len(names):
+            raise ValueError(f"protected names must be unique; got {list(names)}")
+        if not obstacles:
+            names, bodies = (), []
+        return self._step(action, nominal, names, bodies, obstacles, start)
+
+    def _step(
+        self,
+        action: np.ndarray,
+        nominal: list[float],
+        names: tuple[str, ...],
+        bodies: list[tuple],
+        obstacles: Sequence[Ellipsoid],
+        start: float,
+    ) -> tuple[np.ndarray, FilterReport]:
+        """Rows for every pair, the bounded QP, the virtual-state update and the report."""
+        count = len(obstacles)
+        if count != self._obstacle_count:
+            self._z, self._constants, self._obstacle_count = {}, [], count
+        if names != self._names:
+            self._z = {key: z for key, z in self._z.items() if key[0] in names}
+            self._names = names
+        if not bodies:
+            return action.copy(), FilterReport(np.full(count, math.inf), math.inf, False, True, _elapsed_us(start),
+                                               0.0, pair_h=np.zeros((0, count)))
+        constants = [self._obstacle_constants(index, obstacle) for index, obstacle in enumerate(obstacles)]
+        rows = self._rows(bodies, constants)
+        qp_start = time.perf_counter()
+        safe, sigmas, outcome = self._solve(nominal, rows)
+        qp_us = _elapsed_us(qp_start)
+        dt, k = self.dt, self.k
+        for (key, _, _, _, z, tangent, tangent_norm), sigma in zip(rows, sigmas):
+            step = dt * (k + sigma / tangent_norm if tangent_norm > 0.0 else k)
             z_next = (z[0] + step * tangent[0], z[1] + step * tangent[1], z[2] + step * tangent[2])
-            self._z[index] = _unit(z_next) if math.isfinite(sum(z_next)) else z
-        correction = math.dist(safe, nominal) if intervened else 0.0
-        report = FilterReport(np.array(h_values), min(h_values), intervened, feasible, _elapsed_us(start), correction)
+            self._z[key] = _unit(z_next) if math.isfinite(z_next[0] + z_next[1] + z_next[2]) else z
+        intervened = outcome[0]
+        binding: tuple[tuple[str, int], ...] = ()
+        if intervened and len(rows) == 1:
+            binding = (rows[0][0],)  # an active (or, in a fallback, violated) single row
+        elif intervened:
+            binding = tuple(row[0] for row, sigma in zip(rows, sigmas)
+                            if sum(map(mul, row[2], safe)) + row[6] * sigma + row[3]
+                            <= _BINDING_TOLERANCE * (1.0 + abs(row[3])))
+        h_values = [row[1] for row in rows]
+        pair_h = np.array(h_values).reshape(len(bodies), count)
+        h = pair_h.min(axis=0) if len(bodies) > 1 else pair_h[0]
+        report = FilterReport(h, min(h_values), intervened, outcome[1], _elapsed_us(start), math.dist(safe, nominal),
+                              pair_h, names, binding, *outcome[2:6], qp_us, outcome[6])
         return np.array(safe), report
+
+    def _rows(self, bodies: list[tuple], constants: list[tuple]) -> list[tuple]:
+        """One row per pair: (key, h, coefficient of ξ (6), constant β, z, tangent, ‖tangent‖)."""
+        alpha, margin, k = self.alpha, self.margin, self.k
+        rows = []
+        for name, rotation, inv_semi_axes, center, lever, twist_columns, drift in bodies:
+            for index, (obstacle_center, obstacle_shape) in enumerate(constants):
+                key = (name, index)
+                z = self._z.get(key)
+                if z is None:
+                    z = _unit((obstacle_center[0] - center[0], obstacle_center[1] - center[1],
+                               obstacle_center[2] - center[2]))
+                try:
+                    h, eta, zeta, mu = barrier_terms(rotation, inv_semi_axes, center, obstacle_center,
+                                                     obstacle_shape, z, lever)
+                except ZeroDivisionError:  # degenerate floats (an obstacle far below float resolution)
+                    h, eta, zeta, mu = math.nan, (math.nan,) * 3, (math.nan,) * 3, (math.nan,) * 3
+                gradient = eta + zeta
+                constant = alpha * (h - margin)
+                if twist_columns is None:
+                    coefficient = gradient
+                else:
+                    coefficient = tuple([sum(map(mul, gradient, column)) for column in twist_columns])
+                if drift is not None:
+                    constant += sum(map(mul, gradient, drift))
+                mu_z = mu[0] * z[0] + mu[1] * z[1] + mu[2] * z[2]
+                tangent = (mu[0] - mu_z * z[0], mu[1] - mu_z * z[1], mu[2] - mu_z * z[2])
+                tangent_sq = tangent[0] * tangent[0] + tangent[1] * tangent[1] + tangent[2] * tangent[2]
+                rows.append((key, h, coefficient, constant + k * tangent_sq, z, tangent, math.sqrt(tangent_sq)))
+        return rows
+
+    def _solve(self, nominal: list[float], rows: list[tuple]) -> tuple[list[float], list[float], tuple]:
+        """The bounded QP, the keep-mode rotation reduction and the fallbacks.
+
+        Returns:
+            ``(safe action (7), σ per row, (intervened, feasible, rows_used, fallback, rotation_scale,
+            clipped, solver))``.
+        """
+        bound, motion, count = self.action_bound, self._motion, len(rows)
+        keep = self._keep
+        if count == 1 and (keep or self._full) and max(map(abs, nominal[:6])) <= bound:
+            fast = self._project(nominal, rows[0])  # the common case in plain floats
+            if fast is not None:
+                return fast
+        if self._full:
+            reference, rotation, scale = nominal[:6], _NO_ROTATION, 1.0
+            constants = [row[3] for row in rows]
+        else:
+            reference = nominal[:3]
+            rotation = [min(max(value, -bound), bound) for value in nominal[3:6]] if keep else _NO_ROTATION
+            r0, r1, r2 = rotation
+            scale = 1.0 if keep else 0.0
+            constants = [beta + c[3] * r0 + c[4] * r1 + c[5] * r2 for (_, _, c, beta, *_) in rows]
+        clipped = not max(map(abs, nominal[:6] if self._full or keep else reference)) <= bound
+        if not math.isfinite(sum(constants) + sum([sum(row[2]) + row[6] for row in rows])):
+            return [0.0] * 6 + [nominal[6]], [0.0] * count, (True, False, 0, "numerical", 0.0, clipped, "none")
+        weights, lower, upper = self._box
+        qp_rows = [row[2][:motion] for row in rows]
+        norms = [row[6] for row in rows]
+        bounds = [-beta for beta in constants]
+        rate = self.max_virtual_rate
+        x, sigmas, status, used, solver = solve_rows(weights, reference, lower, upper, qp_rows, norms, bounds, rate)
+        if status == "optimal":
+            return self._action(x, rotation, scale, nominal), sigmas, (solver != "none", True, used, "none", scale,
+                                                                        clipped, solver)
+        reduce = keep and any(rotation)
+        if reduce:  # the rotation becomes s·r, s ∈ [0, 1], priced like the rotation it removes
+            turns = [c[3] * r0 + c[4] * r1 + c[5] * r2 for (_, _, c, *_) in rows]
+            weights = [*weights, self._weight * (r0 * r0 + r1 * r1 + r2 * r2)]
+            reference, lower, upper = [*reference, 1.0], [*lower, 0.0], [*upper, 1.0]
+            qp_rows = [(*row, turn) for row, turn in zip(qp_rows, turns)]
+            bounds = [value + turn for value, turn in zip(bounds, turns)]
+            x, sigmas, status, used, solver = solve_rows(weights, reference, lower, upper, qp_rows, norms, bounds, rate)
+            if status == "optimal":
+                return self._action(x, rotation, x[motion], nominal), sigmas, (True, True, used, "none", x[motion],
+                                                                                clipped, solver)
+        reason = "infeasible" if status == "infeasible" else "solver"
+        # Fallback: one common slack s ≥ 0 in every row, priced ρ·s + s² (reference −ρ/2, weight 1).
+        weights, reference = [*weights, 1.0], [*reference, -0.5 * FALLBACK_PENALTY]
+        lower, upper = [*lower, 0.0], [*upper, math.inf]
+        qp_rows = [(*row, 1.0) for row in qp_rows]
+        x, sigmas, status, used, solver = solve_rows(weights, reference, lower, upper, qp_rows, norms, bounds, rate)
+        if status != "optimal":
+            return [0.0] * 6 + [nominal[6]], [0.0] * count, (True, False, used, "solver", 0.0, clipped, solver)
+        scale = x[motion] if reduce else scale
+        return self._action(x, rotation, scale, nominal), sigmas, (True, False, used, reason, scale, clipped, solver)
+
+    def _project(self, nominal: list[float], row: tuple) -> tuple | None:
+        """One row, nominal motion inside the box (full or keep mode): pass-through, or the weighted
+        projection onto the half-space when it stays in the box; ``None`` otherwise (then the general path)."""
+        _, _, coefficient, constant, _, _, norm = row
+        residual = sum(map(mul, coefficient, nominal)) + constant  # map stops at the 6 motion entries
+        if residual >= 0.0:
+            return nominal[:6] + [nominal[6]], [0.0], (False, True, 0, "none", 1.0, False, "none")
+        inverse_weight = self._inverse_weight
+        moved = coefficient[:self._motion]
+        lam = -residual / (inverse_weight * sum(map(mul, moved, moved)) + norm * norm)
+        step = lam * inverse_weight
+        x = [value + step * a for value, a in zip(nominal, moved)]
+        if not (max(map(abs, x)) <= self.action_bound and lam * norm <= self.max_virtual_rate):
+            return None
+        return x + nominal[len(x):], [lam * norm], (True, True, 1, "none", 1.0, False, "closed_form")
+
+    def _action(self, x: list[float], rotation: list[float], scale: float, nominal: list[float]) -> list[float]:
+        """The 7-D action from the QP's motion entries (translational: plus the applied rotation s·r)."""
+        if self._full:
+            return [x[0], x[1], x[2], x[3], x[4], x[5], nominal[6]]
+        return [x[0], x[1], x[2], scale * rotation[0], scale * rotation[1], scale * rotation[2], nominal[6]]
 
     def _obstacle_constants(self, index: int, obstacle: Ellipsoid) -> tuple[tuple[float, ...], tuple[float, ...]]:
         """(pⱼ, Q̄ⱼ² entries), recomputed only when a different object sits at this list position."""
@@ -244,79 +585,11 @@ class EllipsoidCBF:
             self._constants.append(entry)
         return entry[1], entry[2]
 
-    def _residual(self, nominal: list[float], row: tuple) -> float:
-        """c·x_ref + αh of one row: ≥ 0 means the nominal action already satisfies it."""
-        (h, n0, n1, n2, k0, k1, k2, *_), _, (t0, t1, t2) = row
-        residual = n0 * nominal[0] + n1 * nominal[1] + n2 * nominal[2] + self.k * (t0 * t0 + t1 * t1 + t2 * t2)
-        if self._full:
-            residual += k0 * nominal[3] + k1 * nominal[4] + k2 * nominal[5]
-        return residual + self.alpha * (h - self.margin)
 
-    def _project(self, nominal: list[float], row: tuple) -> tuple[list[float], list[float], bool, bool]:
-        """Closed-form weighted projection of x_ref onto the single half-space c·x + αh ≥ 0."""
-        residual = self._residual(nominal, row)
-        if residual >= 0.0:
-            return nominal, [self.k], False, True
-        (_, n0, n1, n2, k0, k1, k2, *_), _, (t0, t1, t2) = row
-        v0, v1, v2, w0, w1, w2, grip = nominal
-        inv_weight = self._inv_weight
-        norm_sq = n0 * n0 + n1 * n1 + n2 * n2
-        if self._full:
-            norm_sq += k0 * k0 + k1 * k1 + k2 * k2
-        lam = -residual / (inv_weight * norm_sq + t0 * t0 + t1 * t1 + t2 * t2)
-        scale = lam * inv_weight
-        if self._full:
-            rotation = [w0 + scale * k0, w1 + scale * k1, w2 + scale * k2]
-        else:
-            rotation = [0.0, 0.0, 0.0]
-        return [v0 + scale * n0, v1 + scale * n1, v2 + scale * n2, *rotation, grip], [self.k + lam], True, True
-
-    def _solve_qp(self, nominal: list[float], rows: list[tuple]) -> tuple[list[float], list[float], bool, bool]:
-        """Several rows: a dense QP in x = [translation, (rotation,) u_z per obstacle]."""
-        count = len(rows)
-        if all(self._residual(nominal, row) >= 0.0 for row in rows):
-            return nominal, [self.k] * count, False, True
-        motion = 6 if self._full else 3
-        size = motion + 3 * count
-        constraint = np.zeros((count, size))
-        bound = np.empty(count)
-        reference = np.empty(size)
-        reference[:motion] = nominal[:motion]
-        for index, (terms, _, tangent) in enumerate(rows):
-            constraint[index, :motion] = terms[1:1 + motion]
-            constraint[index, motion + 3 * index: motion + 3 * index + 3] = tangent
-            reference[motion + 3 * index: motion + 3 * index + 3] = [self.k * value for value in terms[7:10]]
-            bound[index] = self.alpha * (terms[0] - self.margin)
-        weights = np.concatenate([np.full(motion, 1.0 / self._inv_weight), np.ones(3 * count)])
-        solution = _solve_rows(np.diag(weights), -weights * reference, -constraint, bound)
-        if solution is None:
-            return self._fallback(nominal, rows)
-        translation_rotation = solution[:motion].tolist() + ([] if self._full else [0.0, 0.0, 0.0])
-        # ż = (I − zzᵀ)u_z; the part of u_z along the tangent row is what moves z.
-        rates = []
-        for index, (_, _, tangent) in enumerate(rows):
-            u_z = solution[motion + 3 * index: motion + 3 * index + 3]
-            tangent_sq = sum(value * value for value in tangent)
-            rates.append(float(u_z @ tangent) / tangent_sq if tangent_sq > 0.0 else self.k)
-        return translation_rotation + [nominal[6]], rates, True, True
-
-    def _fallback(self, nominal: list[float], rows: list[tuple]) -> tuple[list[float], list[float], bool, bool]:
-        """Infeasible or failed solve: stop translation and rotation, keep the gripper, z keeps climbing."""
-        return [0.0] * 6 + [nominal[6]], [self.k] * len(rows), True, False
-
-
-def _solve_rows(weights: np.ndarray, linear: np.ndarray, g: np.ndarray, h: np.ndarray) -> np.ndarray | None:
-    """min ½xᵀPx + qᵀx s.t. Gx ≤ h with DAQP, then OSQP; None unless an answer satisfies the rows."""
-    for solver, options in (("daqp", {}), ("osqp", {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True})):
-        try:
-            with warnings.catch_warnings():  # an infeasible step is reported in FilterReport, not logged
-                warnings.simplefilter("ignore")
-                x = qpsolvers.solve_qp(weights, linear, g, h, solver=solver, **options)
-        except Exception:  # noqa: BLE001 - a solver crash is one more reason to try the next one
-            x = None
-        if x is not None and np.all(np.isfinite(x)) and np.all(g @ x <= h + _RESIDUAL_TOLERANCE * (1.0 + np.abs(h))):
-            return x
-    return None
+def _frozen(array: np.ndarray) -> np.ndarray:
+    array = array.copy()
+    array.setflags(write=False)
+    return array
 
 
 def _unit(v: tuple[float, float, float]) -> tuple[float, float, float]:
@@ -330,13 +603,13 @@ def _elapsed_us(start: float) -> float:
     return (time.perf_counter() - start) * 1e6
 
 
-def _raise_shape(action: np.ndarray, ee_pos: np.ndarray, ee_quat: np.ndarray) -> None:
-    for name, value, shape in (("action", action, (7,)), ("ee_pos", ee_pos, (3,)), ("ee_quat", ee_quat, (4,))):
+def _raise_shape(*checks: tuple[str, np.ndarray, tuple[int, ...]]) -> None:
+    for name, value, shape in checks:
         if value.shape != shape:
             raise ValueError(f"{name} must have shape {shape}; got shape {value.shape}")
 
 
-def _require_finite(action: np.ndarray, ee_pos: np.ndarray, ee_quat: np.ndarray) -> None:
-    for name, value in (("action", action), ("ee_pos", ee_pos), ("ee_quat", ee_quat)):
+def _require_finite(*checks: tuple[str, np.ndarray]) -> None:
+    for name, value in checks:
         if not np.isfinite(value).all():
             raise ValueError(f"{name} must be finite; got {value.tolist()}")

@@ -1,4 +1,4 @@
-"""The ellipsoid E = {x : ‖Q̄⁻¹(x − c)‖ ≤ 1}, Q̄ = R diag(q) Rᵀ (DESIGN.md §4)."""
+"""The ellipsoid E = {x : ‖Q̄⁻¹(x − c)‖ ≤ 1}, Q̄ = R diag(q) Rᵀ (docs/design.md, "Frames and units")."""
 
 from __future__ import annotations
 
@@ -93,6 +93,41 @@ class Ellipsoid:
         rotation = quat_to_matrix(finite_array("quat_xyzw", quat_xyzw, (4,)))
         offset = finite_array("offset", offset, (3,))
         return cls(center=position + rotation @ offset, rotation=rotation, semi_axes=semi_axes)
+
+    def from_frame(self, position: np.ndarray, quat_xyzw: np.ndarray) -> Ellipsoid:
+        """This ellipsoid, given in a body frame's coordinates, placed in the world at that frame's pose.
+
+        Centre ``position + R·center``, rotation ``R·rotation`` (R the frame's orientation): how an
+        ellipsoid fixed to a moving body (a carried object in the end-effector frame) follows it.
+
+        Args:
+            position: (3,) frame origin in world coordinates.
+            quat_xyzw: (4,) frame orientation, quaternion ``(x, y, z, w)``.
+
+        Example:
+            >>> local = Ellipsoid.sphere([0.0, 0.0, 0.1], 0.05)  # 10 cm along the frame's z axis
+            >>> world = local.from_frame([1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])  # frame z points down
+            >>> np.round(world.center, 12)
+            array([ 1. ,  0. , -0.1])
+        """
+        position = finite_array("position", position, (3,))
+        rotation = quat_to_matrix(finite_array("quat_xyzw", quat_xyzw, (4,)))
+        return Ellipsoid(center=position + rotation @ self.center, rotation=rotation @ self.rotation,
+                         semi_axes=self.semi_axes)
+
+    def to_frame(self, position: np.ndarray, quat_xyzw: np.ndarray) -> Ellipsoid:
+        """This world ellipsoid in the coordinates of a frame at ``position``, ``quat_xyzw`` (inverse of :meth:`from_frame`).
+
+        Example:
+            >>> grasped = Ellipsoid.sphere([0.5, 0.2, 0.9], 0.04)
+            >>> local = grasped.to_frame([0.5, 0.2, 1.0], [1.0, 0.0, 0.0, 0.0])
+            >>> np.round(local.center, 12)  # 10 cm below a downward-pointing frame: +z in the frame
+            array([0. , 0. , 0.1])
+        """
+        position = finite_array("position", position, (3,))
+        rotation = quat_to_matrix(finite_array("quat_xyzw", quat_xyzw, (4,)))
+        return Ellipsoid(center=rotation.T @ (self.center - position), rotation=rotation.T @ self.rotation,
+                         semi_axes=self.semi_axes)
 
     @cached_property
     def shape_matrix(self) -> np.ndarray:

@@ -1,0 +1,283 @@
+"""The filter's quadratic program (docs/design.md, "The bounded QP").
+
+    minimise   Σⱼ wⱼ (xⱼ − rⱼ)² + Σᵢ σᵢ²
+    subject to cᵢ·x + tᵢσᵢ ≥ bᵢ   (one row i per protected-body/obstacle pair)
+               lower ≤ x ≤ upper,   0 ≤ σᵢ ≤ σ_max
+
+x holds the motion (and, in the filter's second tries, a rotation scale or a common slack); σᵢ
+is row i's own virtual-vector slack, so the row matrix is [C | diag(t)].
+
+- **One row** (:func:`one_row`, for any diagonal-weight box QP with one row a·y ≥ b): exact.
+  The KKT conditions give y(λ) = clip(r + λ·a/w, lower, upper) for the row's multiplier λ ≥ 0,
+  and φ(λ) = a·y(λ) is continuous, non-decreasing and piecewise linear with a breakpoint
+  wherever a coordinate reaches or leaves a bound. λ = 0 when the clipped reference satisfies
+  the row; otherwise a walk over the sorted breakpoints solves φ(λ) = b; the row is infeasible
+  exactly when sup φ = Σ aⱼ·(upperⱼ if aⱼ > 0 else lowerⱼ) < b.
+- **Several rows**: the box projection of the reference (σ = 0) is the answer when it satisfies
+  every row. Otherwise rows that hold everywhere in the box (min over the box of cᵢ·x ≥ bᵢ)
+  cannot bind and are dropped, exactly (their σᵢ stays 0); one remaining row is solved exactly,
+  more go to DAQP (a dual active-set solver, called through its own Python API, which costs a
+  few microseconds where a generic front end costs tens). DAQP's answer is accepted only when
+  every row and bound holds to :data:`RESIDUAL_TOLERANCE`.
+
+Infeasible or failed problems are reported (``found = False``), never raised; malformed input to
+:func:`solve_cbf_qp` raises ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+from operator import eq, mul, neg
+
+import daqp
+import numpy as np
+
+from aegis_gym.geometry._checks import finite_array, positive_float, value_text
+
+__all__ = ["RESIDUAL_TOLERANCE", "CBFQPSolution", "one_row", "solve_cbf_qp"]
+
+RESIDUAL_TOLERANCE = 1e-8
+"""DAQP's answer counts when every row and bound holds to this (times 1 + the largest |bound|)."""
+
+DAQP_SETTINGS = {"primal_tol": 1e-10}
+"""DAQP's default primal tolerance (1e-6) is looser than the residual check above."""
+
+
+@dataclass(slots=True)
+class CBFQPSolution:
+    """The answer of :func:`solve_cbf_qp`.
+
+    Attributes:
+        x: (n,) minimiser's x part (meaningful only when ``found``).
+        sigma: (m,) minimiser's σ part.
+        found: an answer satisfying every row and bound was computed.
+        status: ``"optimal"``, ``"infeasible"`` (no point of the box satisfies the rows) or
+            ``"failed"`` (the solver stopped without an acceptable answer).
+        rows_used: rows handed to a solver after dropping those that cannot bind.
+        solver: ``"none"`` (the box projection of the reference), ``"closed_form"`` or ``"daqp"``.
+    """
+
+    x: np.ndarray
+    sigma: np.ndarray
+    found: bool
+    status: str
+    rows_used: int
+    solver: str
+
+
+def solve_cbf_qp(
+    weights: Sequence[float],
+    reference: Sequence[float],
+    lower: Sequence[float],
+    upper: Sequence[float],
+    rows: np.ndarray,
+    tangent_norms: Sequence[float],
+    bounds: Sequence[float],
+    max_virtual_rate: float,
+) -> CBFQPSolution:
+    """Solve the QP in the module docstring.
+
+    Args:
+        weights: (n,) w > 0.
+        reference: (n,) r.
+        lower: (n,) lower bounds of x (``-inf`` allowed).
+        upper: (n,) upper bounds of x (``+inf`` allowed), ≥ ``lower``.
+        rows: (m, n) C.
+        tangent_norms: (m,) t ≥ 0, row i's coefficient of σᵢ.
+        bounds: (m,) b.
+        max_virtual_rate: σ_max > 0.
+
+    Returns:
+        :class:`CBFQPSolution`.
+
+    Raises:
+        ValueError: a wrong shape, a non-finite weight, reference, row, norm or bound, a weight
+            ≤ 0, a negative norm, ``lower > upper`` somewhere, or a bad ``max_virtual_rate``.
+
+    Example:
+        >>> solution = solve_cbf_qp([1.0, 1.0], [0.0, 0.0], [-1.0, -1.0], [1.0, 0.2], [[1.0, 1.0]], [0.0], [1.0], 10.0)
+        >>> solution.x.round(6).tolist(), solution.status, solution.solver  # x₂ stops at its bound
+        ([0.8, 0.2], 'optimal', 'closed_form')
+    """
+    weights = finite_array("weights", weights, (None,))
+    size = weights.size
+    reference = finite_array("reference", reference, (size,))
+    lower, upper = _bound_array("lower", lower, size), _bound_array("upper", upper, size)
+    rows = finite_array("rows", rows, (None, size))
+    count = rows.shape[0]
+    tangent_norms = finite_array("tangent_norms", tangent_norms, (count,))
+    bounds = finite_array("bounds", bounds, (count,))
+    rate = positive_float("max_virtual_rate", max_virtual_rate)
+    if np.any(weights <= 0.0):
+        raise ValueError(f"weights must be > 0; got {value_text(weights)}")
+    if np.any(tangent_norms < 0.0):
+        raise ValueError(f"tangent_norms must be >= 0; got {value_text(tangent_norms)}")
+    if np.any(lower > upper):
+        raise ValueError(f"lower must be <= upper; got lower {value_text(lower)}, upper {value_text(upper)}")
+    x, sigma, status, used, solver = solve_rows(weights.tolist(), reference.tolist(), lower.tolist(), upper.tolist(),
+                                                rows.tolist(), tangent_norms.tolist(), bounds.tolist(), rate)
+    return CBFQPSolution(np.array(x), np.array(sigma), status == "optimal", status, used, solver)
+
+
+def solve_rows(
+    weights: list[float],
+    reference: list[float],
+    lower: list[float],
+    upper: list[float],
+    rows: Sequence[Sequence[float]],
+    tangent_norms: list[float],
+    bounds: list[float],
+    max_virtual_rate: float,
+) -> tuple[list[float], list[float], str, int, str]:
+    """:func:`solve_cbf_qp` on unchecked plain lists (the filter's hot path).
+
+    Returns:
+        ``(x, σ, status, rows_used, solver)``.
+    """
+    count = len(rows)
+    start = [lo if r < lo else (hi if r > hi else r) for r, lo, hi in zip(reference, lower, upper)]
+    holds = [sum(map(mul, row, start)) >= bound for row, bound in zip(rows, bounds)]
+    if all(holds):
+        return start, [0.0] * count, "optimal", 0, "none"
+    if all(map(eq, lower, map(neg, upper))):  # a symmetric box (the filter's motion box): min of a·x is −Σ|aⱼ|·upperⱼ
+        kept = [i for i, held in enumerate(holds) if not (held and -sum(map(mul, map(abs, rows[i]), upper)) >= bounds[i])]
+    else:
+        kept = [i for i, held in enumerate(holds) if not (held and _box_minimum(rows[i], lower, upper) >= bounds[i])]
+    sigma = [0.0] * count
+    if len(kept) == 1:
+        i = kept[0]
+        y, _ = one_row([*rows[i], tangent_norms[i]], [*weights, 1.0], [*reference, 0.0], [*lower, 0.0],
+                       [*upper, max_virtual_rate], bounds[i])
+        if y is None:
+            return start, sigma, "infeasible", 1, "closed_form"
+        sigma[i] = y.pop()
+        return y, sigma, "optimal", 1, "closed_form"
+    x, kept_sigma, status = _daqp(weights, reference, lower, upper, [rows[i] for i in kept],
+                                  [tangent_norms[i] for i in kept], [bounds[i] for i in kept], max_virtual_rate)
+    for i, value in zip(kept, kept_sigma):
+        sigma[i] = value
+    return x, sigma, status, len(kept), "daqp"
+
+
+def one_row(
+    row: Sequence[float],
+    weights: Sequence[float],
+    reference: Sequence[float],
+    lower: Sequence[float],
+    upper: Sequence[float],
+    bound: float,
+) -> tuple[list[float] | None, float]:
+    """Exact minimiser of Σ wⱼ(yⱼ − rⱼ)² s.t. ``row·y >= bound``, ``lower <= y <= upper`` (module docstring).
+
+    Returns:
+        ``(y, λ)``, or ``(None, nan)`` when no point of the box satisfies the row.
+
+    Example:
+        >>> y, lam = one_row([1.0, 1.0], [1.0, 1.0], [0.0, 0.0], [-1.0, -1.0], [1.0, 0.2], 1.0)
+        >>> [round(v, 6) for v in y], round(lam, 6)  # y₂ stops at 0.2; y₁ takes the rest
+        ([0.8, 0.2], 0.8)
+    """
+    y = [lo if r < lo else (hi if r > hi else r) for r, lo, hi in zip(reference, lower, upper)]
+    value = sum(map(mul, row, y))
+    if value >= bound:
+        return y, 0.0
+    if -_box_minimum([-a for a in row], lower, upper) < bound:
+        return None, math.nan
+    # Coordinate j moves (slope aⱼ²/wⱼ) for λ between the two values at which it meets a bound.
+    events = []
+    slope = 0.0
+    for a, w, r, lo, hi in zip(row, weights, reference, lower, upper):
+        if a == 0.0:
+            continue
+        at_lower, at_upper = (lo - r) * w / a, (hi - r) * w / a
+        enter, leave = (at_lower, at_upper) if at_lower < at_upper else (at_upper, at_lower)
+        if leave <= 0.0:
+            continue
+        if enter > 0.0:
+            events.append((enter, a * a / w))
+        else:
+            slope += a * a / w
+        if leave < math.inf:
+            events.append((leave, -a * a / w))
+    events.sort()
+    lam = 0.0
+    for at, change in events:
+        reach = value + slope * (at - lam)
+        if reach >= bound:
+            break
+        value, lam = reach, at
+        slope += change
+    if slope > 0.0:  # else the row holds with equality only at the box corner reached at λ
+        lam += (bound - value) / slope
+    y = [lo if v < lo else (hi if v > hi else v)
+         for v, lo, hi in ((r + lam * a / w, lo, hi) for a, w, r, lo, hi in zip(row, weights, reference, lower, upper))]
+    return y, lam
+
+
+def _daqp(
+    weights: list[float],
+    reference: list[float],
+    lower: list[float],
+    upper: list[float],
+    rows: list[Sequence[float]],
+    tangent_norms: list[float],
+    bounds: list[float],
+    max_virtual_rate: float,
+) -> tuple[list[float], list[float], str]:
+    """Several rows through DAQP on y = [x, σ]; the answer is checked against every row and bound."""
+    size, count = len(weights), len(rows)
+    total = size + count
+    matrix = np.zeros((count, total))
+    matrix[:, :size] = rows
+    matrix.ravel()[size::total + 1] = tangent_norms  # the σ block is diagonal
+    sigma_upper = [max_virtual_rate] * count
+    upper_all = upper + sigma_upper
+    lower_all = lower + [0.0] * count
+    linear = np.array([-w * r for w, r in zip(weights, reference)] + [0.0] * count)
+    failed = [0.0] * size, [0.0] * count, "failed"
+    try:
+        y, _, flag, _ = daqp.solve(_hessian(tuple(weights), count).copy(), linear, matrix,
+                                   np.array(upper_all + [math.inf] * count), np.array(lower_all + bounds),
+                                   **DAQP_SETTINGS)
+    except Exception:  # noqa: BLE001 - a solver crash inside an episode is a failed solve, not an error
+        return failed
+    if flag == -1:
+        return [0.0] * size, [0.0] * count, "infeasible"
+    values = y.tolist()
+    if flag < 1 or not math.isfinite(sum(values)):
+        return failed
+    tolerance = RESIDUAL_TOLERANCE * (1.0 + max(map(abs, bounds)))
+    box_tolerance = RESIDUAL_TOLERANCE * (1.0 + max(map(abs, values)))
+    if not (all(value >= bound - tolerance for value, bound in zip((matrix @ y).tolist(), bounds))
+            and all(lo - box_tolerance <= v <= hi + box_tolerance for v, lo, hi in zip(values, lower_all, upper_all))):
+        return failed
+    return values[:size], values[size:], "optimal"
+
+
+@lru_cache(maxsize=64)
+def _hessian(weights: tuple[float, ...], count: int) -> np.ndarray:
+    """diag(weights, 1 ×count), read-only: the filter's layouts repeat every step (DAQP gets a copy)."""
+    hessian = np.diag(np.concatenate([weights, np.ones(count)]))
+    hessian.setflags(write=False)
+    return hessian
+
+
+def _box_minimum(row: Sequence[float], lower: Sequence[float], upper: Sequence[float]) -> float:
+    """min over the box of row·y (``-inf`` when the box is open in a direction the row sees)."""
+    return sum(a * (lo if a > 0.0 else hi) for a, lo, hi in zip(row, lower, upper) if a != 0.0)
+
+
+def _bound_array(name: str, value: object, size: int) -> np.ndarray:
+    """A (size,) float array that may hold ±inf but no NaN."""
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{name} must be a numeric array of shape ({size},); got {value!r}") from error
+    if array.shape != (size,):
+        raise ValueError(f"{name} must have shape ({size},); got shape {array.shape}")
+    if np.isnan(array).any():
+        raise ValueError(f"{name} must not contain NaN; got {value_text(array)}")
+    return array
