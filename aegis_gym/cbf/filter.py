@@ -444,11 +444,12 @@ class EllipsoidCBF:
         qp_start = time.perf_counter()
         safe, sigmas, outcome = self._solve(nominal, rows)
         qp_us = _elapsed_us(qp_start)
-        dt, k = self.dt, self.k
+        dt, k, states = self.dt, self.k, self._z
         for (key, _, _, _, z, tangent, tangent_norm), sigma in zip(rows, sigmas):
             step = dt * (k + sigma / tangent_norm if tangent_norm > 0.0 else k)
-            z_next = (z[0] + step * tangent[0], z[1] + step * tangent[1], z[2] + step * tangent[2])
-            self._z[key] = _unit(z_next) if math.isfinite(z_next[0] + z_next[1] + z_next[2]) else z
+            z0, z1, z2 = z[0] + step * tangent[0], z[1] + step * tangent[1], z[2] + step * tangent[2]
+            norm = math.sqrt(z0 * z0 + z1 * z1 + z2 * z2)
+            states[key] = (z0 / norm, z1 / norm, z2 / norm) if 0.0 < norm < math.inf else z  # NaN fails too
         intervened = outcome[0]
         binding: tuple[tuple[str, int], ...] = ()
         if intervened and len(rows) == 1:
@@ -459,7 +460,7 @@ class EllipsoidCBF:
                             <= _BINDING_TOLERANCE * (1.0 + abs(row[3])))
         h_values = [row[1] for row in rows]
         pair_h = np.array(h_values).reshape(len(bodies), count)
-        h = pair_h.min(axis=0) if len(bodies) > 1 else pair_h[0]
+        h = pair_h[0] if len(bodies) == 1 else np.array([min(h_values[j::count]) for j in range(count)])
         report = FilterReport(h, min(h_values), intervened, outcome[1], _elapsed_us(start), math.dist(safe, nominal),
                               pair_h, names, binding, *outcome[2:6], qp_us, outcome[6])
         return np.array(safe), report

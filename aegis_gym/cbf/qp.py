@@ -30,7 +30,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
-from operator import eq, mul, neg
+from operator import eq, ge, mul, neg
 
 import daqp
 import numpy as np
@@ -233,14 +233,13 @@ def _daqp(
     matrix = np.zeros((count, total))
     matrix[:, :size] = rows
     matrix.ravel()[size::total + 1] = tangent_norms  # the σ block is diagonal
-    sigma_upper = [max_virtual_rate] * count
-    upper_all = upper + sigma_upper
-    lower_all = lower + [0.0] * count
-    linear = np.array([-w * r for w, r in zip(weights, reference)] + [0.0] * count)
+    upper_all = [*upper, *[max_virtual_rate] * count]
+    lower_all = [*lower, *[0.0] * count]
+    linear = np.array([*[-w * r for w, r in zip(weights, reference)], *[0.0] * count])
     failed = [0.0] * size, [0.0] * count, "failed"
     try:
         y, _, flag, _ = daqp.solve(_hessian(tuple(weights), count).copy(), linear, matrix,
-                                   np.array(upper_all + [math.inf] * count), np.array(lower_all + bounds),
+                                   np.array([*upper_all, *[math.inf] * count]), np.array([*lower_all, *bounds]),
                                    **DAQP_SETTINGS)
     except Exception:  # noqa: BLE001 - a solver crash inside an episode is a failed solve, not an error
         return failed
@@ -251,7 +250,7 @@ def _daqp(
         return failed
     tolerance = RESIDUAL_TOLERANCE * (1.0 + max(map(abs, bounds)))
     box_tolerance = RESIDUAL_TOLERANCE * (1.0 + max(map(abs, values)))
-    if not (all(value >= bound - tolerance for value, bound in zip((matrix @ y).tolist(), bounds))
+    if not (all(map(ge, (matrix @ y).tolist(), [bound - tolerance for bound in bounds]))
             and all(lo - box_tolerance <= v <= hi + box_tolerance for v, lo, hi in zip(values, lower_all, upper_all))):
         return failed
     return values[:size], values[size:], "optimal"

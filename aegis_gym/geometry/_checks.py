@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+_SMALL = 64
+"""Arrays up to this size are screened for non-finite entries in plain floats."""
 
 
 def finite_array(name: str, value: object, shape: tuple[int | None, ...]) -> np.ndarray:
@@ -15,9 +20,12 @@ def finite_array(name: str, value: object, shape: tuple[int | None, ...]) -> np.
         array = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as error:
         raise ValueError(f"{name} must be a numeric array of shape {_shape_text(shape)}; got {value!r}") from error
-    if array.ndim != len(shape) or any(want is not None and got != want for got, want in zip(array.shape, shape)):
+    if array.shape != shape and (
+        array.ndim != len(shape) or any(want is not None and got != want for got, want in zip(array.shape, shape))
+    ):
         raise ValueError(f"{name} must have shape {_shape_text(shape)}; got shape {array.shape}")
-    if not np.isfinite(array).all():
+    # Small arrays (poses, shapes): a float sum screens them faster than numpy; inf/NaN make it non-finite.
+    if not (array.size <= _SMALL and math.isfinite(sum(array.ravel().tolist()))) and not np.isfinite(array).all():
         raise ValueError(f"{name} must be finite; got {value_text(array)}")
     return array
 

@@ -49,10 +49,10 @@ class Ellipsoid:
         center = finite_array("center", self.center, (3,))
         rotation = finite_array("rotation", self.rotation, (3, 3))
         semi_axes = finite_array("semi_axes", self.semi_axes, (3,))
-        if np.any(semi_axes <= 0.0):
+        if not min(semi_axes.tolist()) > 0.0:
             raise ValueError(f"semi_axes must be > 0; got {value_text(semi_axes)}")
-        deviation = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
-        if deviation > ROTATION_TOLERANCE or np.linalg.det(rotation) < 0.0:
+        if not _is_rotation(rotation.ravel().tolist()):
+            deviation = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
             raise ValueError(
                 "rotation must be orthonormal with determinant +1 "
                 f"(max |RᵀR − I| = {deviation:.3g}, det = {np.linalg.det(rotation):.3g}); got {rotation.tolist()}"
@@ -176,6 +176,19 @@ class Ellipsoid:
         if missing:
             raise ValueError(f"data must hold center, rotation and semi_axes; missing {missing} in keys {sorted(data)}")
         return cls(center=data["center"], rotation=data["rotation"], semi_axes=data["semi_axes"])
+
+
+def _is_rotation(r: list[float]) -> bool:
+    """Whether the row-major 3×3 ``r`` has |RᵀR − I| ≤ ROTATION_TOLERANCE entrywise and det ≥ 0 (plain floats)."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
+    columns = ((r00, r10, r20), (r01, r11, r21), (r02, r12, r22))
+    for i in range(3):
+        a = columns[i]
+        for j in range(i, 3):
+            b = columns[j]
+            if abs(a[0] * b[0] + a[1] * b[1] + a[2] * b[2] - (1.0 if i == j else 0.0)) > ROTATION_TOLERANCE:
+                return False
+    return r00 * (r11 * r22 - r12 * r21) - r01 * (r10 * r22 - r12 * r20) + r02 * (r10 * r21 - r11 * r20) >= 0.0
 
 
 def contact_function(first: Ellipsoid, second: Ellipsoid) -> float:

@@ -5,6 +5,7 @@ Every function accepts a single element or a stack (leading batch dimensions) an
 
 from __future__ import annotations
 
+import math
 from typing import TypeVar
 
 import numpy as np
@@ -27,7 +28,7 @@ def _last_axis(name: str, value: object, size: int) -> np.ndarray:
     array = np.asarray(value, dtype=np.float64)
     if array.ndim == 0 or array.shape[-1] != size:
         raise ValueError(f"{name} must have shape (..., {size}); got shape {array.shape}")
-    if not np.isfinite(array).all():
+    if not (array.size <= size and math.isfinite(sum(array.tolist()))) and not np.isfinite(array).all():
         raise ValueError(f"{name} must be finite; got {value_text(array)}")
     return array
 
@@ -70,6 +71,12 @@ def quat_to_matrix(quat: np.ndarray) -> np.ndarray:
                [ 0.,  0.,  1.]])
     """
     quat = _last_axis("quat", quat, 4)
+    if quat.shape == (4,):  # one quaternion: plain floats, several times faster than the stacked path
+        x, y, z, w = quat.tolist()
+        norm_sq = x * x + y * y + z * z + w * w
+        if norm_sq < 1e-12:
+            raise ValueError(f"quat must be non-zero; got {value_text(quat)}")
+        return np.array(quat_to_matrix_entries(x, y, z, w, norm_sq)).reshape(3, 3)
     norm_sq = np.einsum("...i,...i->...", quat, quat)
     if np.any(norm_sq < 1e-12):
         raise ValueError(f"quat must be non-zero; got {value_text(quat)}")
