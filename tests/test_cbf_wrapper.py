@@ -15,8 +15,12 @@ from aegis_gym.wrappers import CBFActionWrapper, EllipsoidFitWrapper, ObstacleGr
 CBF_TYPES = {
     "h": np.ndarray,
     "h_min": float,
+    "h_pairs": np.ndarray,
+    "binding": str,
     "intervened": bool,
     "feasible": bool,
+    "fallback": str,
+    "rows_used": int,
     "nominal_action": np.ndarray,
     "safe_action": np.ndarray,
     "correction_norm": float,
@@ -67,6 +71,12 @@ class TrueEllipsoids(gym.Wrapper):
             "ee_center": ee.center.copy(),
             "ee_rotation": ee.rotation.copy(),
             "ee_semi_axes": ee.semi_axes.copy(),
+            "protected_names": ("gripper",),
+            "protected_twist": ("ee",),
+            "protected_active": np.array([True]),
+            "protected_center": ee.center[None].copy(),
+            "protected_rotation": ee.rotation[None].copy(),
+            "protected_semi_axes": ee.semi_axes[None].copy(),
             "fit_ms": 0.0,
         }
         return info
@@ -206,7 +216,8 @@ def test_spaces_unchanged_and_arguments_recorded():
     env = CBFActionWrapper(TrueEllipsoids(base), mode="translational", alpha=4.0)
     assert env.action_space == base.action_space and env.observation_space == base.observation_space
     assert env.spec.additional_wrappers[-1].kwargs == {
-        "mode": "translational", "alpha": 4.0, "k": 10.0, "gain": 0.2, "dt": 0.05, "enforce": True,
+        "mode": "translational", "alpha": 4.0, "k": 10.0, "gain": 0.2, "dt": 0.05, "enforce": True, "margin": 0.0,
+        "rotation": "keep", "drift": True,
     }
 
 

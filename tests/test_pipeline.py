@@ -257,6 +257,13 @@ def _service_error(point: list[str]) -> tuple[type[Exception], str] | None:
     return None
 
 
+def _toy_error(point: list[str]) -> tuple[type[Exception], str] | None:
+    """The fail-fast error of a sweep point the toy world cannot run: it has no arm links to protect."""
+    if any(o in ("+filter/protection=arm", "+filter/protection=support") for o in point):
+        return ValueError, "the robot has no link 'robot0_link4'; its bodies are \\['ee_ellipsoid'\\]"
+    return None
+
+
 @pytest.mark.parametrize("preset", PRESETS)
 def test_every_preset_runs_each_of_its_jobs_on_the_toy_env(tmp_path, monkeypatch, preset):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
@@ -266,7 +273,7 @@ def test_every_preset_runs_each_of_its_jobs_on_the_toy_env(tmp_path, monkeypatch
         if any("perception=vlm" in o for o in point):
             overrides.append(dead_vlm)
         cfg = toy_config(tmp_path / str(index), *overrides)
-        expected_error = _service_error(point)
+        expected_error = _service_error(point) or _toy_error(point)
         if expected_error is not None:
             with pytest.raises(expected_error[0], match=expected_error[1]):
                 run(cfg)

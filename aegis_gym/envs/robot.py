@@ -154,6 +154,7 @@ class LinkKinematics:
         rotations: (n, 3, 3) body rotations (columns: body axes in the world).
         twist_maps: (n, 6, 6) T_L: [v_L; ω_L] of the body origin per commanded EE twist [v; ω].
         drift: (n, 6) d_L, the links' twist from the posture null-space motion (not the action).
+        ee_twist: (6,) the end-effector site's measured twist [v; ω] = J q̇ (world frame).
     """
 
     names: tuple[str, ...]
@@ -161,6 +162,7 @@ class LinkKinematics:
     rotations: np.ndarray
     twist_maps: np.ndarray
     drift: np.ndarray
+    ee_twist: np.ndarray
 
 
 class ArmKinematics:
@@ -240,6 +242,7 @@ class ArmKinematics:
             rotations=rotations,
             twist_maps=twist_maps,
             drift=link_jacobians @ joint_velocity - twist_maps @ ee_twist,
+            ee_twist=ee_twist,
         )
 
 

@@ -525,6 +525,29 @@ class ToyEllipsoidEnv(gym.Env):
         """The toy's goal is a position, not an object: ``[]``."""
         return []
 
+    # ------------------------------------------------------------------ whole-robot protection
+    def held_object(self) -> str:
+        """The toy's gripper holds nothing: ``""`` (its fingers only open and close)."""
+        return ""
+
+    def object_points(self, name: str) -> np.ndarray:
+        """(n, 3) world points on the surface of obstacle ``name``'s ellipsoid (its own shape)."""
+        return _ellipsoid_surface(self._obstacle(self._index(name)))
+
+    def gripper_points(self) -> np.ndarray:
+        """(n, 3) world points on the end-effector ellipsoid (the robot's self-filter)."""
+        return _ellipsoid_surface(self.ee_ellipsoid())
+
+    def link_points(self, name: str) -> np.ndarray:
+        """The toy robot is a free-flying end effector: it has no links, so every name is refused."""
+        raise ValueError(f"the robot has no link {name!r}; its bodies are [{EE_GEOM!r}] (the toy has no arm)")
+
+    def link_poses(self, names) -> tuple[np.ndarray, np.ndarray]:
+        """See :meth:`link_points`: the toy has no arm links."""
+        for name in names:
+            self.link_points(name)
+        return np.zeros((0, 3)), np.zeros((0, 3, 3))
+
     def obstacle_geom_corners(self, obstacle: str) -> np.ndarray:
         ellipsoid = self._obstacle(self._index(obstacle))
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
@@ -537,3 +560,13 @@ class ToyEllipsoidEnv(gym.Env):
         if obstacle not in self._names:
             raise ValueError(f"unknown obstacle {obstacle!r}; obstacles in this scene: {self._names}")
         return self._names.index(obstacle)
+
+
+def _ellipsoid_surface(ellipsoid: Ellipsoid, rings: int = 9, per_ring: int = 16) -> np.ndarray:
+    """Points on an ellipsoid's surface (poles and latitude rings), world frame."""
+    polar = np.linspace(0.0, np.pi, rings)[1:-1, None]
+    azimuth = np.linspace(0.0, 2.0 * np.pi, per_ring, endpoint=False)[None, :]
+    unit = np.stack([np.sin(polar) * np.cos(azimuth), np.sin(polar) * np.sin(azimuth),
+                     np.broadcast_to(np.cos(polar), (rings - 2, per_ring))], axis=-1).reshape(-1, 3)
+    unit = np.vstack([unit, [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]])
+    return (unit * ellipsoid.semi_axes) @ ellipsoid.rotation.T + ellipsoid.center

@@ -137,7 +137,11 @@ class PolicySettings:
 
 @dataclass(frozen=True)
 class SafetySettings:
-    """``filter`` and ``perception`` together: the AEGIS layer's wrapper arguments."""
+    """``filter`` and ``perception`` together: the AEGIS layer's wrapper arguments.
+
+    ``grounding`` is ``perception.grounding`` with ``filter.grounding`` (optional) merged over it: the
+    perception preset says how to see, the filter what to protect against (its obstacle set).
+    """
 
     name: str
     perception: str
@@ -150,7 +154,8 @@ class SafetySettings:
         return cls(
             name=str(_get(safety, "name", "filter")),
             perception=str(_get(perception, "name", "perception")),
-            grounding=dict(_get(perception, "grounding", "perception")),
+            # the filter may add grounding arguments (its obstacle set, the carried object) over the perception's
+            grounding={**_get(perception, "grounding", "perception"), **(safety.get("grounding") or {})},
             fit=dict(_get(safety, "fit", "filter")),
             cbf=dict(_get(safety, "cbf", "filter")),
         )

@@ -7,51 +7,66 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from aegis_gym.cbf import EllipsoidCBF, FilterReport, barrier
+from aegis_gym.cbf import EllipsoidCBF, FilterReport, ProtectedEllipsoid, barrier
+from aegis_gym.envs.actions import clip_pose_action
 from aegis_gym.geometry import Ellipsoid, quat_to_matrix
 from aegis_gym.wrappers._checks import require_info, require_pose_actions, require_scene
 
 OBSTACLE_FIELDS = ("center", "rotation", "semi_axes")
+PROTECTED_FIELDS = ("protected_names", "protected_twist", "protected_active", "protected_center",
+                    "protected_rotation", "protected_semi_axes")
+EE_TWIST = "ee"
 
 
 class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """Filter each nominal action through :class:`aegis_gym.cbf.EllipsoidCBF` (DESIGN.md §5).
+    """Filter each nominal action through :class:`aegis_gym.cbf.EllipsoidCBF` (docs/design.md).
 
     The obstacles are the first ``count`` rows of the latest ``info["ellipsoids"]`` the inner env
     returned (from reset or the previous step; an :class:`EllipsoidFitWrapper` inside this wrapper
-    writes them), the end-effector pose is ``env.unwrapped.scene.ee_pose()`` and the end-effector
-    ellipsoid is the fit layer's (its ``ee_semi_axes`` of the episode and the offset implied by
-    ``ee_center``), so both layers always agree on it. With no obstacle known the action passes
-    through unchanged (``active = False``). The QP has no action bounds: its action is clipped to
-    the action space before it is sent (``safe_action`` is what was sent). Infeasible or failed
-    solves are the filter's documented fallback, flagged by ``feasible = False``; they never raise.
+    writes them), and so are the protected ellipsoids (``protected_*``: the gripper, the carried
+    object while held, the arm links, as the fit layer's ``protect`` chose). Each protected
+    ellipsoid gets one row per obstacle: a slot riding on the end effector (``protected_twist ==
+    "ee"``) moves with the commanded end-effector twist; an arm link moves with it through the
+    link's twist map J_L J⁺ and its posture drift, read from ``scene.link_kinematics`` at the
+    step (docs/design.md, "Whole-robot protection"). With no obstacle known the action passes
+    through unchanged (``active = False``).
 
-    Writes ``info["cbf"]`` on reset and every step: ``h`` (one value per obstacle slot of
-    ``info["ellipsoids"]``, ``+inf`` in the unused slots: no constraint), ``h_min`` (``+inf`` with no obstacle),
-    ``intervened``, ``feasible``, ``nominal_action``, ``safe_action``, ``correction_norm``,
-    ``solve_us``, ``active``, ``intervention_count`` (steps with an intervention this episode)
-    and ``enforced``. On a step, ``h`` is the barrier *before* the step: the value the filter
-    constrained that step's applied action with (the state after the step shows up in the next
-    step's ``h``). On reset the action fields are zeros, ``active`` is False and ``h`` is the
-    barrier of the reset state with the filter's initial virtual vector (the centre-to-centre
-    direction), i.e. the value the first step will start from.
+    The nominal action is first clipped to the action space as robosuite's controller would
+    (:func:`aegis_gym.envs.actions.clip_pose_action`; NaN or a wrong shape raise), and the action
+    box is a constraint of the filter's QP, so ``safe_action`` is exactly what the filter
+    certified and what is sent. Infeasible or failed solves are the filter's documented fallback,
+    flagged by ``feasible = False`` and ``fallback``; they never raise.
+
+    Writes ``info["cbf"]`` on reset and every step (fields in ``docs/info_contract.md``): ``h``
+    (per obstacle slot, the smallest over the protected ellipsoids; ``+inf`` in unused slots),
+    ``h_min``, ``h_pairs`` (protected slot × obstacle slot), ``binding`` (the protected slot
+    whose row bound the action, "" if none), ``intervened``, ``feasible``, ``fallback``,
+    ``rows_used``, ``nominal_action``, ``safe_action``, ``correction_norm``, ``solve_us``,
+    ``active``, ``intervention_count`` and ``enforced``. On a step, the barrier values are those
+    *before* the step: the values the step's action was filtered with. On reset the action fields
+    are zeros, ``active`` is False and the barrier values are the reset state's with the filter's
+    initial virtual vectors (the centre-to-centre directions).
 
     Args:
         env: an env whose info carries ``"ellipsoids"`` (wrap an :class:`EllipsoidFitWrapper`),
             with a (7,) Box action space (OSC_POSE deltas) and the scene interface.
-        mode: ``"full"`` (translation and rotation) or ``"translational"`` (rotation zeroed while
-            the filter intervenes).
-        alpha: class-K gain α of the barrier condition ḣ ≥ −α h.
+        mode: ``"full"`` (translation and rotation) or ``"translational"``.
+        alpha: class-K gain α of the barrier condition ḣ ≥ −α (h − margin).
         k: gain of the virtual state's reference (climbs towards the maximal h).
-        gain: the action-to-velocity factor of the QP model (0.2).
+        gain: the action-to-velocity factor of the paper's QP weights (0.2).
         dt: step of the virtual-state update (s).
         enforce: ``False`` = measure only: the filter runs and is recorded, but the nominal
             action is applied (the baseline run that records h).
+        margin: clearance (m) the rows keep (0 = the paper's).
+        rotation: translational mode: ``"keep"`` (the nominal rotation is applied and certified)
+            or ``"zero"`` (the paper's authors' code: rotation always zeroed).
+        drift: include the arm links' posture null-space drift in their rows.
 
     Raises:
         TypeError: the action space is not a (7,) Box, the env has no scene interface, or
-            ``enforce`` is not a bool.
-        ValueError: a bad ``mode``, ``alpha``, ``k``, ``gain`` or ``dt`` (checked by the filter).
+            ``enforce``/``drift`` is not a bool.
+        ValueError: a bad ``mode``, ``rotation``, ``alpha``, ``k``, ``gain``, ``dt`` or ``margin``
+            (checked by the filter).
         RuntimeError: on reset/step when the inner env's info has no ``"ellipsoids"``.
 
     Example:
@@ -74,21 +89,30 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gain: float = 0.2,
         dt: float = 0.05,
         enforce: bool = True,
+        margin: float = 0.0,
+        rotation: str = "keep",
+        drift: bool = True,
     ) -> None:
         require_pose_actions(env, "CBFActionWrapper")
         require_scene(env, "CBFActionWrapper")
-        if not isinstance(enforce, (bool, np.bool_)):
-            raise TypeError(f"enforce must be a bool, got {enforce!r}")
-        self._filter_kwargs = {"mode": mode, "alpha": alpha, "k": k, "gain": gain, "dt": dt}
-        self.filter = EllipsoidCBF(**self._filter_kwargs)  # checks mode and the numbers
-        gym.utils.RecordConstructorArgs.__init__(self, mode=mode, alpha=alpha, k=k, gain=gain, dt=dt, enforce=enforce)
+        for name, value in (("enforce", enforce), ("drift", drift)):
+            if not isinstance(value, (bool, np.bool_)):
+                raise TypeError(f"{name} must be a bool, got {value!r}")
+        self._filter_kwargs = {"mode": mode, "alpha": alpha, "k": k, "gain": gain, "dt": dt, "margin": margin,
+                               "rotation": rotation}
+        self.filter = EllipsoidCBF(**self._filter_kwargs)  # checks mode, rotation and the numbers
+        gym.utils.RecordConstructorArgs.__init__(
+            self, mode=mode, alpha=alpha, k=k, gain=gain, dt=dt, enforce=enforce, margin=margin, rotation=rotation,
+            drift=drift,
+        )
         gym.Wrapper.__init__(self, env)
         self.enforce = bool(enforce)
-        self._low = np.asarray(self.action_space.low, dtype=np.float64)
-        self._high = np.asarray(self.action_space.high, dtype=np.float64)
+        self.drift = bool(drift)
         self._ellipsoids: dict[str, Any] = {}
         self._obstacles: list[Ellipsoid] = []
         self._slots = 0
+        self._protected: dict[str, Any] = {}
+        self._links: tuple[str, ...] = ()
         self._intervention_count = 0
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -98,49 +122,90 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         offset = quat_to_matrix(quat).T @ (np.asarray(ellipsoids["ee_center"]) - position)
         self.filter = EllipsoidCBF(**self._filter_kwargs, ee_semi_axes=ellipsoids["ee_semi_axes"], ee_offset=offset)
         self._intervention_count = 0
-        ee = self.filter.ee_ellipsoid(position, quat)
-        h = np.array([barrier(ee, obstacle, _initial_z(ee, obstacle)).h for obstacle in self._obstacles])
-        report = FilterReport(h, float(h.min(initial=np.inf)), False, True, 0.0, 0.0)
+        protected = self._protected_bodies()
+        pairs = np.array([[barrier(body.ellipsoid, obstacle, _initial_z(body.ellipsoid, obstacle)).h
+                           for obstacle in self._obstacles] for body in protected]).reshape(len(protected), -1)
+        h = pairs.min(axis=0) if len(protected) else np.full(len(self._obstacles), np.inf)
+        report = FilterReport(h, float(h.min(initial=np.inf)), False, True, 0.0, 0.0, pair_h=pairs,
+                              protected=tuple(body.name for body in protected))
         info["cbf"] = self._record(np.zeros(7), np.zeros(7), report, active=False)
         return obs, info
 
     def step(self, action):
-        nominal = np.array(action, dtype=np.float64)
-        if nominal.shape != (7,):
-            raise ValueError(f"action must have shape (7,), got {nominal.shape}")
+        received = np.array(action, dtype=np.float64)
+        if received.shape != (7,):
+            raise ValueError(f"action must have shape (7,), got {received.shape}")
+        nominal = clip_pose_action(received).action
         active = bool(self._obstacles)
-        position, quat = self.env.unwrapped.scene.ee_pose()
-        safe, report = self.filter.filter(nominal, position, quat, self._obstacles)  # no obstacle: unchanged
-        safe = np.clip(safe, self._low, self._high)  # the QP has no action bounds; the env has
+        if active:
+            safe, report = self.filter.filter_protected(nominal, self._protected_bodies(), self._obstacles)
+        else:
+            safe, report = self.filter.filter_protected(nominal, (), ())
         self._intervention_count += bool(report.intervened)
         obs, reward, terminated, truncated, info = self.env.step(safe if self.enforce else nominal)
         self._read(info)
-        info["cbf"] = self._record(nominal, safe, report, active=active)
+        info["cbf"] = self._record(received, safe, report, active=active)
         return obs, reward, terminated, truncated, info
 
     def _read(self, info: dict[str, Any]) -> dict[str, Any]:
-        """Keep the valid obstacles (first ``count`` rows) of ``info["ellipsoids"]``, rebuilt only when they change."""
+        """Keep the valid obstacles (first ``count`` rows) and the protected slots of ``info["ellipsoids"]``."""
         producer = "EllipsoidFitWrapper (inside ObstacleGroundingWrapper)"
         ellipsoids = require_info(info, "ellipsoids", "CBFActionWrapper", producer)
+        missing = [key for key in PROTECTED_FIELDS if key not in ellipsoids]
+        if missing:
+            raise RuntimeError(f"info['ellipsoids'] lacks {missing}: its producer must write the protected "
+                               "ellipsoids (see docs/info_contract.md; EllipsoidFitWrapper does)")
         count = int(ellipsoids["count"])
         rows = {key: np.asarray(ellipsoids[key], dtype=np.float64)[:count] for key in OBSTACLE_FIELDS}
         if not all(np.array_equal(rows[key], self._ellipsoids.get(key)) for key in OBSTACLE_FIELDS):
             self._ellipsoids = {key: rows[key].copy() for key in OBSTACLE_FIELDS}
             self._obstacles = [Ellipsoid(*fields) for fields in zip(*(rows[key] for key in OBSTACLE_FIELDS))]
         self._slots = len(ellipsoids["center"])
+        self._protected = {key: ellipsoids[key] for key in PROTECTED_FIELDS}
+        self._links = tuple(twist for twist in ellipsoids["protected_twist"] if twist != EE_TWIST)
         return ellipsoids
 
+    def _protected_bodies(self) -> list[ProtectedEllipsoid]:
+        """The active protected slots at the current state, with their levers, twist maps and drift."""
+        scene = self.env.unwrapped.scene
+        slots = self._protected
+        ee_position = np.asarray(scene.ee_pose()[0], dtype=np.float64)
+        kinematics = scene.link_kinematics(self._links) if self._links else None
+        bodies = []
+        for index, (name, twist) in enumerate(zip(slots["protected_names"], slots["protected_twist"])):
+            if not slots["protected_active"][index]:
+                continue
+            ellipsoid = Ellipsoid(slots["protected_center"][index], slots["protected_rotation"][index],
+                                  slots["protected_semi_axes"][index])
+            if twist == EE_TWIST:
+                bodies.append(ProtectedEllipsoid(name, ellipsoid, ellipsoid.center - ee_position))
+                continue
+            link = kinematics.names.index(twist)
+            drift = kinematics.drift[link] if self.drift else None
+            bodies.append(ProtectedEllipsoid(name, ellipsoid, ellipsoid.center - kinematics.positions[link],
+                                             kinematics.twist_maps[link], drift))
+        return bodies
+
     def _record(self, nominal: np.ndarray, safe: np.ndarray, report: FilterReport, *, active: bool) -> dict[str, Any]:
+        names = tuple(self._protected.get("protected_names", ()))
         h = np.full(self._slots, np.inf)
         h[: len(report.h)] = report.h
+        pairs = np.full((len(names), self._slots), np.inf)
+        rows = [names.index(name) for name in report.protected]
+        if rows and report.pair_h.size:
+            pairs[rows, : report.pair_h.shape[1]] = report.pair_h
         return {
             "h": h,
             "h_min": float(report.h_min),
+            "h_pairs": pairs,
+            "binding": report.binding[0][0] if report.binding else "",
             "intervened": bool(report.intervened),
             "feasible": bool(report.feasible),
+            "fallback": str(report.fallback),
+            "rows_used": int(report.rows_used),
             "nominal_action": nominal.copy(),
-            "safe_action": safe.copy(),
-            "correction_norm": float(np.linalg.norm(safe - nominal)),
+            "safe_action": np.array(safe, dtype=np.float64),
+            "correction_norm": float(np.linalg.norm(np.asarray(safe) - nominal)),
             "solve_us": float(report.solve_us),
             "active": active,
             "intervention_count": self._intervention_count,
@@ -149,7 +214,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
 
 def _initial_z(ee: Ellipsoid, obstacle: Ellipsoid) -> np.ndarray:
-    """The filter's first virtual vector: unit, from the EE ellipsoid's centre to the obstacle's (+x if equal)."""
+    """The filter's first virtual vector: unit, from the protected ellipsoid's centre to the obstacle's (+x if equal)."""
     direction = obstacle.center - ee.center
     norm = np.linalg.norm(direction)
     return direction / norm if norm > 0.0 else np.array([1.0, 0.0, 0.0])

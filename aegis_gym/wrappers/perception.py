@@ -668,7 +668,10 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._episode_semi_axes = self.ee_semi_axes
         self._fitted_at: int | None = None
         self._obstacles: list[tuple[str, str, Ellipsoid]] = []
-        self._link_shapes: list[Ellipsoid] | None = None  # in each link's own frame, fitted once
+        scene = self.env.unwrapped.scene
+        # in each link's own frame, fitted once; a robot without these links fails here, not mid-episode
+        self._link_shapes = [fit_mvee(np.asarray(scene.link_points(link), dtype=np.float64),
+                                      min_semi_axis=self.min_semi_axis) for link in self.arm_links]
         self._carried_source: CarriedCapture | None = None
         self._carried_shape: Ellipsoid | None = None  # in the frame it rides in
         self._fit_ms = 0.0
@@ -680,10 +683,6 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._episode_semi_axes = self.tall_object_semi_axes if tall else self.ee_semi_axes
         self._fitted_at = None
         self._carried_source = self._carried_shape = None
-        if self.arm_links and self._link_shapes is None:
-            scene = self.env.unwrapped.scene
-            self._link_shapes = [fit_mvee(np.asarray(scene.link_points(link), dtype=np.float64), min_semi_axis=self.min_semi_axis)
-                                 for link in self.arm_links]
         self._write(info)
         return obs, info
 

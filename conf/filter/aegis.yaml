@@ -1,13 +1,22 @@
-# AEGIS, full action space: u = [u_v, u_omega, u_z] in R^9 (docs/design.md section 5).
+# AEGIS, full action space (docs/design.md): u = [u_v, u_omega, sigma] with the action box inside the QP.
+# The paper's layer: the gripper ellipsoid against the identified obstacle. aegis_t and aegis_wb inherit it.
 name: aegis
+grounding:                    # merged over perception.grounding (ObstacleGroundingWrapper)
+  obstacle_set: identified    # identified | with_support (+ its pedestal) | non_task (every non-task object; segmentation only)
+  carried_object: false       # ground what the gripper holds when a grasp closes
 fit:                          # EllipsoidFitWrapper
-  ee_semi_axes: [0.06, 0.12, 0.11]   # end-effector ellipsoid in the gripper frame (m)
+  protect: [gripper]          # any of gripper, carried_object, arm (robot0_link4..7)
+  max_obstacles: 1            # obstacle slots (with_support needs 2)
+  ee_semi_axes: [0.06, 0.12, 0.11]   # gripper ellipsoid in the end-effector frame (m); = aegis_gym.geometry.gripper
   ee_offset: [0.0, 0.0, -0.08]
   min_semi_axis: 0.005               # smallest obstacle semi-axis (flat or thin clouds)
 cbf:                          # CBFActionWrapper
   mode: full
-  alpha: 10.0                 # class-K gain: h_dot >= -alpha h
+  alpha: 10.0                 # class-K gain: h_dot >= -alpha (h - margin)
   k: 10.0                     # virtual-state gain (z climbs toward the max-h direction)
-  gain: 0.2                   # action -> velocity of the model
+  gain: 0.2                   # the paper's action -> velocity factor (sets the QP weights)
   dt: 0.05                    # control period (20 Hz)
+  margin: 0.0                 # clearance the rows keep (m)
+  rotation: keep              # translational mode: keep (applied and certified) | zero (the authors' code)
+  drift: true                 # arm rows include the posture null-space drift
   enforce: true               # false: record h and the would-be correction, apply the nominal action

@@ -1,5 +1,6 @@
-# AEGIS, translational: u = [u_v, u_z] in R^6; rotation zeroed while the layer intervenes.
-# Everything else is aegis's (docs/design.md section 5); a new filter inherits it the same way.
+# AEGIS, translational: u = [u_v, sigma]; the nominal rotation is applied and certified (rotation: keep),
+# or zeroed as in the authors' code (filter.cbf.rotation=zero, the paper's column).
+# Everything else is aegis's (docs/design.md); a new filter inherits it the same way.
 defaults:
   - aegis
   - _self_

@@ -9,7 +9,8 @@ header: |-
 footer: |-
   Examples:
     python run.py                                       scripted expert, spatial task 0 level II, 3 episodes
-    python run.py +filter=aegis                         the same with the safety layer
+    python run.py +filter=aegis                         the same with the safety layer (the paper's: gripper only)
+    python run.py +filter=aegis_wb                      the whole-robot layer: gripper, carried object, arm, pedestal
     python run.py env=toy policy=random env.episodes=0:20 workers=2
     python run.py experiment=safelibero policy=pi05 +filter=aegis_t policy.host=gpu-node
     python run.py -m +filter=aegis,aegis_t launcher=joblib
@@ -35,5 +36,6 @@ template: |-
   ablation_ee_size       end-effector ellipsoid scale (multirun)
   ablation_perception    identify x ground: oracle_seg, oracle_gdino, vlm_seg, vlm_gdino (multirun)
   ablation_action_space  translational (aegis_t) vs full action space (aegis) (multirun)
+  ablation_protection    gripper only, + carried object, + arm links, + pedestal (= aegis_wb) (multirun)
 
   ${hydra.help.footer}
