@@ -18,7 +18,8 @@ is row i's own virtual-vector slack, so the row matrix is [C | diag(t)].
   cannot bind and are dropped, exactly (their σᵢ stays 0); one remaining row is solved exactly,
   more go to DAQP (a dual active-set solver, called through its own Python API, which costs a
   few microseconds where a generic front end costs tens). DAQP's answer is accepted only when
-  every row and bound holds to :data:`RESIDUAL_TOLERANCE`.
+  every row and bound holds to :data:`RESIDUAL_TOLERANCE`; entries that overshoot a bound by
+  rounding are then set onto it, so an answer never leaves the box.
 
 Infeasible or failed problems are reported (``found = False``), never raised; malformed input to
 :func:`solve_cbf_qp` raises ``ValueError``.
@@ -253,6 +254,7 @@ def _daqp(
     if not (all(map(ge, (matrix @ y).tolist(), [bound - tolerance for bound in bounds]))
             and all(lo - box_tolerance <= v <= hi + box_tolerance for v, lo, hi in zip(values, lower_all, upper_all))):
         return failed
+    values = [lo if v < lo else (hi if v > hi else v) for v, lo, hi in zip(values, lower_all, upper_all)]  # ≤ 1e-8 moves
     return values[:size], values[size:], "optimal"
 
 

@@ -14,6 +14,7 @@ compare the filter with it; ``scripts/bench_safety.py`` times it. Not used in th
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -171,9 +172,10 @@ def _cvxpy_solver(backend: str) -> str:
 
 
 def _options(solver: str) -> dict:
+    """Tight tolerances: the reference is compared with exact answers to ~1e-6."""
     if solver == "OSQP":
         return {"eps_abs": 1e-10, "eps_rel": 1e-10, "polishing": True, "max_iter": 200_000}
-    return {}
+    return {"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11, "tol_feas": 1e-11}
 
 
 def _solve(weights, reference, rows, constants, limits, limit_bounds, solver) -> np.ndarray | None:
@@ -183,7 +185,9 @@ def _solve(weights, reference, rows, constants, limits, limit_bounds, solver) ->
     u = cp.Variable(len(weights))
     problem = cp.Problem(cp.Minimize(cp.sum(cp.multiply(weights, cp.square(u - reference)))),
                          [rows @ u + constants >= 0.0, limits @ u <= limit_bounds])
-    problem.solve(solver=solver, **_options(solver))
+    with warnings.catch_warnings():  # "may be inaccurate" at these tolerances: the status says it
+        warnings.simplefilter("ignore")
+        problem.solve(solver=solver, **_options(solver))
     if problem.status not in ("optimal", "optimal_inaccurate"):
         return None
     return np.asarray(u.value)
@@ -195,9 +199,11 @@ def _least_violation(weights, reference, rows, constants, limits, limit_bounds, 
 
     u, s = cp.Variable(len(weights)), cp.Variable()
     feasible = [rows @ u + constants + s >= 0.0, limits @ u <= limit_bounds, s >= 0.0]
-    cp.Problem(cp.Minimize(s), feasible).solve(solver=solver, **_options(solver))
-    worst = float(s.value)
-    problem = cp.Problem(cp.Minimize(cp.sum(cp.multiply(weights, cp.square(u - reference)))),
-                         [rows @ u + constants + worst * (1.0 + 1e-9) + 1e-10 >= 0.0, limits @ u <= limit_bounds])
-    problem.solve(solver=solver, **_options(solver))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cp.Problem(cp.Minimize(s), feasible).solve(solver=solver, **_options(solver))
+        worst = float(s.value)
+        problem = cp.Problem(cp.Minimize(cp.sum(cp.multiply(weights, cp.square(u - reference)))),
+                             [rows @ u + constants + worst * (1.0 + 1e-9) + 1e-10 >= 0.0, limits @ u <= limit_bounds])
+        problem.solve(solver=solver, **_options(solver))
     return np.asarray(u.value), worst

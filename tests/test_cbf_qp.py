@@ -1,0 +1,255 @@
+"""The bounded QP: the exact one-row solution and DAQP against cvxpy, the filter against the literal reference
+(box, virtual-rate bound, keep/zero, rotation reduction, least-violation fallback), and translational keep's
+certificate."""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import numpy as np
+import pytest
+from cbf_scenes import RNG, near_obstacle, overlapping_scene, pair_values, random_bodies, row_residuals, z_rate
+
+from aegis_gym.cbf import CBFQPSolution, EllipsoidCBF, ProtectedEllipsoid, barrier, solve_cbf_qp
+from aegis_gym.cbf.qp import one_row
+from aegis_gym.cbf.reference import ReferencePair, reference_qp
+from aegis_gym.geometry import Ellipsoid, axis_angle_to_matrix, contact_function, matrix_to_quat
+
+GRIPPER_DOWN = np.diag([1.0, -1.0, -1.0])
+
+
+# --- the QP itself -------------------------------------------------------------------------------------
+
+
+def cvxpy_qp(weights, reference, lower, upper, rows, norms, bounds, rate):
+    """The same QP written for cvxpy + Clarabel: (x, σ) or None when infeasible."""
+    x, sigma = cp.Variable(len(weights)), cp.Variable(len(bounds))
+    constraints = [rows @ x + cp.multiply(norms, sigma) >= bounds, sigma >= 0, sigma <= rate, x >= lower]
+    finite = np.isfinite(upper)
+    if finite.any():
+        constraints.append(x[np.flatnonzero(finite)] <= upper[finite])
+    problem = cp.Problem(cp.Minimize(cp.sum(cp.multiply(weights, cp.square(x - reference))) + cp.sum_squares(sigma)),
+                         constraints)
+    problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+    return None if problem.status not in ("optimal", "optimal_inaccurate") else (x.value, sigma.value)
+
+
+def test_solve_cbf_qp_known_answers() -> None:
+    # One row, nothing reaches a bound: the weighted projection x = r + λW⁻¹c, σ = λt.
+    solution = solve_cbf_qp([1.0, 4.0], [0.0, 0.0], [-1.0, -1.0], [1.0, 1.0], [[1.0, 2.0]], [0.5], [1.0], 10.0)
+    lam = 1.0 / (1.0 + 4.0 / 4.0 + 0.25)
+    np.testing.assert_allclose(solution.x, [lam, 2.0 * lam / 4.0], atol=1e-15)
+    np.testing.assert_allclose(solution.sigma, [0.5 * lam], atol=1e-15)
+    assert isinstance(solution, CBFQPSolution) and solution.found and solution.solver == "closed_form"
+    # The reference already satisfies every row: its box projection, no solver.
+    solution = solve_cbf_qp([1.0, 1.0], [3.0, 0.0], [-1.0, -1.0], [1.0, 1.0], [[1.0, 0.0], [0.0, -1.0]], [0.0, 0.0],
+                            [0.5, -2.0], 10.0)
+    assert solution.x.tolist() == [1.0, 0.0] and solution.solver == "none" and solution.rows_used == 0
+    # Infeasible in the box: sup of x₁ + x₂ + 0.1σ is 2 + 0.1·10 = 3 < 3.5.
+    solution = solve_cbf_qp([1.0, 1.0], [0.0, 0.0], [-1.0, -1.0], [1.0, 1.0], [[1.0, 1.0]], [0.1], [3.5], 10.0)
+    assert not solution.found and solution.status == "infeasible"
+    # Two rows that meet at a corner only: x = (1, 1), both rows with equality.
+    solution = solve_cbf_qp([1.0, 1.0], [0.0, 0.0], [-1.0, -1.0], [1.0, 1.0], [[1.0, 0.0], [0.0, 1.0]], [0.0, 0.0],
+                            [1.0, 1.0], 10.0)
+    np.testing.assert_allclose(solution.x, [1.0, 1.0], atol=1e-9)
+    assert solution.found and solution.solver == "daqp" and solution.rows_used == 2
+
+
+def test_one_row_walks_past_the_bounds_it_meets() -> None:
+    """Coordinates stop at their bounds one after another; a reference outside the box starts clipped."""
+    y, lam = one_row([1.0, 1.0, 1.0], [1.0, 1.0, 1.0], [0.0, 0.9, 2.0], [-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], 2.7)
+    # y₃ starts at 1 (clipped) and cannot move; y₂ stops at 1 after λ = 0.1; y₁ = 0.7.
+    np.testing.assert_allclose(y, [0.7, 1.0, 1.0], atol=1e-15)
+    assert lam == pytest.approx(0.7)
+    y, lam = one_row([1.0, -2.0], [1.0, 1.0], [0.0, 0.0], [-1.0, -1.0], [1.0, 1.0], 3.0)  # exactly the corner
+    np.testing.assert_allclose(y, [1.0, -1.0], atol=1e-15)
+    assert one_row([1.0, -2.0], [1.0, 1.0], [0.0, 0.0], [-1.0, -1.0], [1.0, 1.0], 3.0 + 1e-9) == (None, pytest.approx(np.nan, nan_ok=True))
+
+
+@pytest.mark.parametrize("count", [1, 2, 3, 5, 8, 12])
+def test_solve_cbf_qp_matches_cvxpy_on_random_problems(count: int) -> None:
+    agreed = {"optimal": 0, "infeasible": 0}
+    for _ in range(25):
+        size = int(RNG.integers(3, 8))
+        weights = RNG.uniform(0.2, 3.0, size)
+        reference = RNG.normal(size=size) * 1.2  # sometimes outside the box
+        lower, upper = -RNG.uniform(0.3, 1.5, size), RNG.uniform(0.3, 1.5, size)
+        if RNG.random() < 0.3:
+            upper[-1] = np.inf  # like the fallback's common slack
+        rows = RNG.normal(size=(count, size)) * (RNG.random((count, size)) < 0.85)
+        norms = np.abs(RNG.normal(size=count)) * 0.3 * (RNG.random(count) < 0.8)
+        bounds = RNG.normal(size=count) * 1.5
+        solution = solve_cbf_qp(weights, reference, lower, upper, rows, norms, bounds, 5.0)
+        expected = cvxpy_qp(weights, reference, lower, upper, rows, norms, bounds, 5.0)
+        assert solution.found == (expected is not None), (solution.status, count)
+        agreed[solution.status] += 1
+        if expected is None:
+            continue
+        np.testing.assert_allclose(solution.x, expected[0], atol=2e-6)
+        np.testing.assert_allclose(solution.sigma, expected[1], atol=2e-5)  # an interior-point σ near 0 is loose
+
+        def cost(x, sigma):
+            return float(weights @ (x - reference) ** 2 + sigma @ sigma)
+
+        assert cost(solution.x, solution.sigma) <= cost(*expected) + 1e-9  # never worse than cvxpy's
+        assert np.all(rows @ solution.x + norms * solution.sigma >= bounds - 1e-8)  # residuals
+        assert np.all(solution.x >= lower) and np.all(solution.x <= upper)
+        assert np.all(solution.sigma >= 0.0) and np.all(solution.sigma <= 5.0)
+    assert agreed["optimal"] >= 5
+
+
+@pytest.mark.parametrize(
+    ("arguments", "match"),
+    [
+        ({"weights": [1.0, 0.0]}, r"weights must be > 0; got \[1.0, 0.0\]"),
+        ({"reference": [0.0]}, r"reference must have shape \(2,\); got shape \(1,\)"),
+        ({"lower": [0.0, np.nan]}, r"lower must not contain NaN; got \[0.0, nan\]"),
+        ({"upper": [-2.0, 1.0]}, r"lower must be <= upper; got lower \[-1.0, -1.0\], upper \[-2.0, 1.0\]"),
+        ({"rows": [[1.0, 0.0, 0.0]]}, r"rows must have shape \(n, 2\); got shape \(1, 3\)"),
+        ({"tangent_norms": [-0.1]}, r"tangent_norms must be >= 0; got \[-0.1\]"),
+        ({"bounds": [np.inf]}, r"bounds must be finite; got \[inf\]"),
+        ({"max_virtual_rate": 0.0}, "max_virtual_rate must be a finite number > 0; got 0.0"),
+    ],
+)
+def test_solve_cbf_qp_rejects_bad_input(arguments, match) -> None:
+    good = {"weights": [1.0, 1.0], "reference": [0.0, 0.0], "lower": [-1.0, -1.0], "upper": [1.0, 1.0],
+            "rows": [[1.0, 1.0]], "tangent_norms": [0.1], "bounds": [0.5], "max_virtual_rate": 10.0}
+    with pytest.raises(ValueError, match=match):
+        solve_cbf_qp(**(good | arguments))
+
+
+# --- the filter against the literal reference ------------------------------------------------------------
+
+MODES = [("full", "keep"), ("translational", "keep"), ("translational", "zero")]
+
+
+def filter_and_reference(cbf: EllipsoidCBF, bodies, obstacles, action, ee_rotation):
+    cbf.filter_protected(np.zeros(7), bodies, obstacles)  # z set and one climb step taken
+    zs = cbf.virtual_states
+    values = pair_values(bodies, obstacles, zs)
+    safe, report = cbf.filter_protected(action, bodies, obstacles)
+    expected = reference_qp(action, ee_rotation, [ReferencePair(value, z, body.twist_map, body.drift)
+                                                  for value, z, body in values],
+                            mode=cbf.mode, rotation=cbf.rotation, margin=cbf.margin)
+    return safe, report, expected, values, zs
+
+
+@pytest.mark.parametrize(("mode", "rotation"), MODES)
+def test_filter_matches_the_reference_on_random_row_sets(mode: str, rotation: str) -> None:
+    """1..12 rows of gripper, carried-object and link type; feasible and infeasible; answers, residuals, the box."""
+    seen = {"none": 0, "closed_form": 0, "daqp": 0, "fallback": 0, "reduced": 0}
+    for case in range(60):
+        bodies_count, obstacle_count = int(RNG.integers(1, 5)), int(RNG.integers(1, 4))
+        if case % 2:
+            bodies, obstacles = overlapping_scene(bodies_count, obstacle_count)
+        else:
+            bodies, _ = random_bodies(bodies_count)
+            obstacles = [near_obstacle(bodies[int(RNG.integers(bodies_count))].ellipsoid) for _ in range(obstacle_count)]
+        cbf = EllipsoidCBF(mode=mode, rotation=rotation, margin=0.001)
+        action = np.concatenate([RNG.uniform(-1.2, 1.2, 6), [0.4]])
+        ee_rotation = axis_angle_to_matrix(RNG.normal(size=3))  # the reference's u_v frame: any rotation
+        safe, report, expected, values, zs = filter_and_reference(cbf, bodies, obstacles, action, ee_rotation)
+        assert report.feasible == expected.feasible
+        np.testing.assert_allclose(safe, expected.action, atol=1e-5)
+        assert report.rotation_scale == pytest.approx(expected.rotation_scale, abs=1e-5)
+        assert np.all(np.abs(safe[:6]) <= cbf.action_bound) and safe[6] == action[6]  # executed = certified, in the box
+        residuals = row_residuals(cbf, safe, values, cbf.virtual_states)
+        if report.feasible:
+            assert residuals.min() >= -1e-7
+            seen[report.solver] += 1
+        else:  # the documented fallback: the smallest achievable worst violation, exactly
+            assert report.fallback == "infeasible" and report.intervened
+            assert -residuals.min() == pytest.approx(expected.worst_violation, abs=1e-6)
+            seen["fallback"] += 1
+        seen["reduced"] += 0.0 < report.rotation_scale < 1.0
+        for (value, z, _), z_after in zip(values, cbf.virtual_states.reshape(-1, 3)):  # σ within its bound
+            tangent = value.dh_dz - z * (value.dh_dz @ z)
+            if np.linalg.norm(tangent) > 1e-9:
+                sigma = z_rate(z, z_after, cbf.dt) @ tangent / np.linalg.norm(tangent) - cbf.k * np.linalg.norm(tangent)
+                assert -1e-6 <= sigma <= cbf.max_virtual_rate + 1e-6
+    assert seen["closed_form"] and seen["daqp"] and seen["fallback"], seen
+    if rotation == "keep" and mode == "translational":
+        assert seen["reduced"], seen
+
+
+def lever_arm_case(h_gap: float) -> tuple[ProtectedEllipsoid, Ellipsoid]:
+    """A link sphere that the EE rotation ω_z swings toward +x at 2 m/s per rad/s, while EE translation moves it at
+    0.1 m/s per m/s: an obstacle h_gap ahead in +x (centre-to-centre z is optimal for spheres: no tangent)."""
+    twist_map = np.zeros((6, 6))
+    twist_map[:3, :3] = 0.1 * np.eye(3)
+    twist_map[0, 5] = 2.0
+    link = ProtectedEllipsoid("link5", Ellipsoid.sphere([0.0, 0.0, 1.0], 0.05), np.zeros(3), twist_map)
+    return link, Ellipsoid.sphere([0.1 + h_gap, 0.0, 1.0], 0.05)
+
+
+def test_translational_keep_reduces_a_rotation_that_makes_the_rows_infeasible() -> None:
+    link, obstacle = lever_arm_case(0.01)  # h = 0.01: the link may approach at α·h = 0.1 m/s
+    action = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0, -1.0])  # pure ω_z: the link at 2 m/s into the obstacle
+    keep = EllipsoidCBF(mode="translational")
+    safe, report = keep.filter_protected(action, [link], [obstacle])
+    # 0.1·v_x + 2·s ≤ 0.1 needs s ≤ 0.1 at v_x = −1: the rows with the full rotation are infeasible.
+    assert report.feasible and report.fallback == "none" and 0.0 < report.rotation_scale < 0.1
+    assert 0.1 * safe[0] + 2.0 * safe[5] == pytest.approx(0.1, abs=1e-9)  # the row binds
+    np.testing.assert_allclose(safe[3:6], [0.0, 0.0, report.rotation_scale], atol=1e-15)
+    value = barrier(link.ellipsoid, obstacle, np.array([1.0, 0.0, 0.0]))
+    expected = reference_qp(action, np.eye(3), [ReferencePair(value, np.array([1.0, 0.0, 0.0]), link.twist_map)],
+                            mode="translational")
+    np.testing.assert_allclose(safe, expected.action, atol=1e-6)
+    zero, zero_report = EllipsoidCBF(mode="translational", rotation="zero").filter_protected(action, [link], [obstacle])
+    assert zero_report.feasible and zero_report.rotation_scale == 0.0 and not zero_report.intervened
+    np.testing.assert_array_equal(zero, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
+
+
+def test_when_even_no_rotation_is_infeasible_the_fallback_minimises_the_violation() -> None:
+    link, obstacle = lever_arm_case(-0.05)  # penetrating: needs 0.1·v_x + 2·s ≤ −0.5, at best −0.1
+    action = np.array([0.3, 0.2, 0.0, 0.0, 0.0, 1.0, 0.5])
+    safe, report = EllipsoidCBF(mode="translational").filter_protected(action, [link], [obstacle])
+    assert not report.feasible and report.fallback == "infeasible" and report.intervened
+    np.testing.assert_allclose(safe, [-1.0, 0.2, 0.0, 0.0, 0.0, 0.0, 0.5], atol=1e-9)  # v_y stays nominal
+    assert report.rotation_scale == pytest.approx(0.0, abs=1e-12) and report.binding == (("link5", 0),)
+
+
+def test_full_mode_row_with_bounds_active_matches_the_reference_and_stays_in_the_box() -> None:
+    """A hard push into a close obstacle: the correction saturates translation entries at the box."""
+    cbf = EllipsoidCBF()
+    position, quat = np.array([0.0, 0.0, 0.92]), matrix_to_quat(GRIPPER_DOWN)
+    obstacle = Ellipsoid(center=[0.16, 0.02, 1.0], rotation=axis_angle_to_matrix([0.3, 0.1, 0.2]),
+                         semi_axes=[0.05, 0.05, 0.05])
+    action = np.array([1.0, -1.0, 1.0, 0.9, -0.9, 0.9, 1.0])
+    cbf.filter(np.zeros(7), position, quat, [obstacle])
+    z = cbf.virtual_states[0, 0]
+    value = barrier(cbf.ee_ellipsoid(position, quat), obstacle, z, pivot=position)
+    safe, report = cbf.filter(action, position, quat, [obstacle])
+    expected = reference_qp(action, GRIPPER_DOWN, [ReferencePair(value, z)], backend="osqp")  # polished: on the bound
+    np.testing.assert_allclose(safe, expected.action, atol=1e-9)
+    assert report.intervened and report.feasible and report.solver == "closed_form"
+    assert np.any(np.abs(safe[:6]) == 1.0) and np.all(np.abs(safe[:6]) <= 1.0)
+
+
+# --- translational keep: the certificate the rotation used to break ------------------------------------------
+
+
+def test_translational_keep_never_lets_the_rotation_break_the_condition() -> None:
+    """On random states near an obstacle, ḣ + α(h − margin) ≥ 0 holds at every applied action (rotation included).
+
+    Control: the behaviour before ``rotation="keep"`` — the nominal rotation passed through unchecked whenever the
+    translation-only row held — breaks the condition on some of these same states."""
+    broken_before, checked = 0, 0
+    for _ in range(400):
+        cbf = EllipsoidCBF(mode="translational")
+        position = RNG.normal(size=3) * 0.05 + [0.0, 0.0, 1.0]
+        quat = matrix_to_quat(axis_angle_to_matrix(RNG.normal(size=3) * 0.6) @ GRIPPER_DOWN)
+        ee = cbf.ee_ellipsoid(position, quat)
+        obstacle = near_obstacle(ee, 0.0, 0.03)
+        cbf.filter(np.zeros(7), position, quat, [obstacle])
+        z = cbf.virtual_states[0, 0]
+        value = barrier(ee, obstacle, z, pivot=position)
+        action = np.concatenate([RNG.uniform(-0.3, 0.3, 3), RNG.uniform(-1.0, 1.0, 3), [-1.0]])
+        safe, report = cbf.filter(action, position, quat, [obstacle])
+        z_dot = z_rate(z, cbf.virtual_states[0, 0], cbf.dt)
+        residual = value.dh_dp @ safe[:3] + value.dh_dtheta @ safe[3:6] + value.dh_dz @ z_dot + cbf.alpha * value.h
+        assert report.feasible and residual >= -1e-9
+        checked += 1
+        tangent = value.dh_dz - z * (value.dh_dz @ z)
+        translation_only = value.dh_dp @ action[:3] + cbf.k * tangent @ tangent + cbf.alpha * value.h
+        broken_before += translation_only >= 0.0 and translation_only + value.dh_dtheta @ action[3:6] < -1e-9
+    assert checked == 400 and broken_before >= 4
