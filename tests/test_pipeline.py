@@ -375,3 +375,22 @@ def test_the_loop_requests_images_only_before_the_steps_a_policy_reads(tmp_path,
     run(toy_config(tmp_path, *policy, f"env.id={COUNTING_TOY_ID}", "env.episodes=[0,1]"))
     assert ImageRequestCountingToy.requests[-2:] == [requested_after, requested_after]
     assert all(r["status"] == "ok" for r in read_jsonl(tmp_path / "episodes.jsonl"))
+
+
+@pytest.mark.slow
+@pytest.mark.ci
+def test_a_pi05_server_whose_chunks_overshoot_gives_ok_safelibero_episodes_with_clipped_steps_counted(tmp_path):
+    from test_pi05_client import OpenpiServer, chunk
+
+    with OpenpiServer() as server:  # chunk q holds x = q and y = 0..9: most actions lie outside [-1, 1]
+        base = ["env=safelibero", "progress=false", "output.plots=false", f"run_dir={tmp_path}"]
+        summary = run(compose_config([*base, "policy=pi05", "policy.host=127.0.0.1", f"policy.port={server.port}",
+                                      "env.episodes=[0]", "env.horizon=10"]))
+        requests = len(server.requests)
+    (record,) = read_jsonl(tmp_path / "episodes.jsonl")
+    assert (record["status"], record["error"], record["steps"]) == ("ok", "", 10)
+    executed = np.concatenate([chunk(query)[:5] for query in (1, 2)])
+    assert requests == 2
+    assert record["action_clipped_steps"] == int(np.sum(np.abs(executed).max(axis=1) > 1.0)) == 8
+    assert record["action_max_overshoot"] == pytest.approx(np.abs(executed).max() - 1.0) == 3.0
+    assert summary["totals"]["errors"] == 0
