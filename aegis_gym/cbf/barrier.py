@@ -123,7 +123,11 @@ def barrier_terms(
     k0 = (m1 * z2 - m2 * z1) - (g1 * a2 - g2 * a1) + (l1 * n2 - l2 * n1)
     k1 = (m2 * z0 - m0 * z2) - (g2 * a0 - g0 * a2) + (l2 * n0 - l0 * n2)
     k2 = (m0 * z1 - m1 * z0) - (g0 * a1 - g1 * a0) + (l0 * n1 - l1 * n0)
-    return BarrierTerms(h, (n0, n1, n2), (k0, k1, k2), (m0, m1, m2))
+    return _new_terms(BarrierTerms, (h, (n0, n1, n2), (k0, k1, k2), (m0, m1, m2)))
+
+
+_new_terms = tuple.__new__
+"""Builds a :class:`BarrierTerms` without the generated ``__new__`` (a third of the cost, on the hot path)."""
 
 
 def _inverse_radius_times(

@@ -57,7 +57,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from operator import mul
+from operator import is_, mul
 
 import numpy as np
 
@@ -102,8 +102,6 @@ QUAT_NORM_TOLERANCE = 1e-3
 _NO_ROTATION = (0.0, 0.0, 0.0)
 _GRIPPER_ONLY = (GRIPPER,)
 
-_BINDING_TOLERANCE = 1e-7
-"""A row counts as binding when its residual is at most this (times 1 + |its constant|)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -193,8 +191,9 @@ class FilterReport:
         correction_norm: ‖safe_action − action‖.
         pair_h: (K, J) barrier value per (protected body, obstacle) pair, rows in ``protected`` order.
         protected: the protected bodies' names.
-        binding: the ``(name, obstacle index)`` pairs whose rows hold with equality (or are
-            violated) at the applied action; empty when the filter did not intervene.
+        binding: the ``(name, obstacle index)`` pairs whose rows bind the applied action (a
+            non-zero multiplier in the QP that gave it; in a fallback, the rows at the worst
+            violation); empty when the filter did not intervene.
         rows_used: rows handed to the QP solver after the rows that cannot bind were dropped.
         fallback: one of :data:`FALLBACKS` (``"none"`` when ``feasible``).
         rotation_scale: the share s of the nominal rotation applied in translational keep mode
@@ -305,7 +304,8 @@ class EllipsoidCBF:
         self._z: dict[tuple[str, int], tuple[float, float, float]] = {}
         self._names: tuple[str, ...] = ()
         self._obstacle_count = 0
-        self._constants: list[tuple[Ellipsoid, tuple[float, ...], tuple[float, ...]]] = []
+        self._constants: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
+        self._constant_sources: list[Ellipsoid] = []
         self._box = ([self._weight] * self._motion, [-self.action_bound] * self._motion,
                      [self.action_bound] * self._motion)  # weights and bounds of the motion entries
 
@@ -314,7 +314,7 @@ class EllipsoidCBF:
         self._z = {}
         self._names = ()
         self._obstacle_count = 0
-        self._constants = []
+        self._constants, self._constant_sources = [], []
 
     @property
     def virtual_states(self) -> np.ndarray:
@@ -432,17 +432,16 @@ class EllipsoidCBF:
         """Rows for every pair, the bounded QP, the virtual-state update and the report."""
         count = len(obstacles)
         if count != self._obstacle_count:
-            self._z, self._constants, self._obstacle_count = {}, [], count
+            self._z, self._obstacle_count = {}, count
         if names != self._names:
             self._z = {key: z for key, z in self._z.items() if key[0] in names}
             self._names = names
         if not bodies:
             return action.copy(), FilterReport(np.full(count, math.inf), math.inf, False, True, _elapsed_us(start),
                                                0.0, pair_h=np.zeros((0, count)))
-        constants = [self._obstacle_constants(index, obstacle) for index, obstacle in enumerate(obstacles)]
-        rows = self._rows(bodies, constants)
+        rows = self._rows(bodies, self._obstacle_constants(obstacles))
         qp_start = time.perf_counter()
-        safe, sigmas, outcome = self._solve(nominal, rows)
+        safe, sigmas, active, outcome = self._solve(nominal, rows)
         qp_us = _elapsed_us(qp_start)
         dt, k, states = self.dt, self.k, self._z
         for (key, _, _, _, z, tangent, tangent_norm), sigma in zip(rows, sigmas):
@@ -451,16 +450,14 @@ class EllipsoidCBF:
             norm = math.sqrt(z0 * z0 + z1 * z1 + z2 * z2)
             states[key] = (z0 / norm, z1 / norm, z2 / norm) if 0.0 < norm < math.inf else z  # NaN fails too
         intervened = outcome[0]
-        binding: tuple[tuple[str, int], ...] = ()
-        if intervened and len(rows) == 1:
-            binding = (rows[0][0],)  # an active (or, in a fallback, violated) single row
-        elif intervened:
-            binding = tuple(row[0] for row, sigma in zip(rows, sigmas)
-                            if sum(map(mul, row[2], safe)) + row[6] * sigma + row[3]
-                            <= _BINDING_TOLERANCE * (1.0 + abs(row[3])))
+        binding = tuple([row[0] for row, bound_it in zip(rows, active) if bound_it])
         h_values = [row[1] for row in rows]
-        pair_h = np.array(h_values).reshape(len(bodies), count)
-        h = pair_h[0] if len(bodies) == 1 else np.array([min(h_values[j::count]) for j in range(count)])
+        if len(bodies) == 1:
+            h = np.array(h_values)
+            pair_h = h.reshape(1, count)
+        else:
+            pair_h = np.array(h_values).reshape(len(bodies), count)
+            h = np.array([min(h_values[j::count]) for j in range(count)])
         report = FilterReport(h, min(h_values), intervened, outcome[1], _elapsed_us(start), math.dist(safe, nominal),
                               pair_h, names, binding, *outcome[2:6], qp_us, outcome[6])
         return np.array(safe), report
@@ -499,8 +496,8 @@ class EllipsoidCBF:
         """The bounded QP, the keep-mode rotation reduction and the fallbacks.
 
         Returns:
-            ``(safe action (7), σ per row, (intervened, feasible, rows_used, fallback, rotation_scale,
-            clipped, solver))``.
+            ``(safe action (7), σ per row, active per row, (intervened, feasible, rows_used, fallback,
+            rotation_scale, clipped, solver))``.
         """
         bound, motion, count = self.action_bound, self._motion, len(rows)
         keep = self._keep
@@ -519,16 +516,18 @@ class EllipsoidCBF:
             constants = [beta + c[3] * r0 + c[4] * r1 + c[5] * r2 for (_, _, c, beta, *_) in rows]
         clipped = not max(map(abs, nominal[:6] if self._full or keep else reference)) <= bound
         if not math.isfinite(sum(constants) + sum([sum(row[2]) + row[6] for row in rows])):
-            return [0.0] * 6 + [nominal[6]], [0.0] * count, (True, False, 0, "numerical", 0.0, clipped, "none")
+            return [0.0] * 6 + [nominal[6]], [0.0] * count, [False] * count, (True, False, 0, "numerical", 0.0,
+                                                                              clipped, "none")
         weights, lower, upper = self._box
         qp_rows = [row[2][:motion] for row in rows]
         norms = [row[6] for row in rows]
         bounds = [-beta for beta in constants]
         rate = self.max_virtual_rate
-        x, sigmas, status, used, solver = solve_rows(weights, reference, lower, upper, qp_rows, norms, bounds, rate)
+        x, sigmas, status, used, solver, active = solve_rows(weights, reference, lower, upper, qp_rows, norms, bounds,
+                                                             rate)
         if status == "optimal":
-            return self._action(x, rotation, scale, nominal), sigmas, (solver != "none", True, used, "none", scale,
-                                                                        clipped, solver)
+            return self._action(x, rotation, scale, nominal), sigmas, active, (solver != "none", True, used, "none",
+                                                                                scale, clipped, solver)
         reduce = keep and any(rotation)
         if reduce:  # the rotation becomes s·r, s ∈ [0, 1], priced like the rotation it removes
             turns = [c[3] * r0 + c[4] * r1 + c[5] * r2 for (_, _, c, *_) in rows]
@@ -536,20 +535,24 @@ class EllipsoidCBF:
             reference, lower, upper = [*reference, 1.0], [*lower, 0.0], [*upper, 1.0]
             qp_rows = [(*row, turn) for row, turn in zip(qp_rows, turns)]
             bounds = [value + turn for value, turn in zip(bounds, turns)]
-            x, sigmas, status, used, solver = solve_rows(weights, reference, lower, upper, qp_rows, norms, bounds, rate)
+            x, sigmas, status, used, solver, active = solve_rows(weights, reference, lower, upper, qp_rows, norms,
+                                                                 bounds, rate)
             if status == "optimal":
-                return self._action(x, rotation, x[motion], nominal), sigmas, (True, True, used, "none", x[motion],
-                                                                                clipped, solver)
+                return self._action(x, rotation, x[motion], nominal), sigmas, active, (True, True, used, "none",
+                                                                                        x[motion], clipped, solver)
         reason = "infeasible" if status == "infeasible" else "solver"
         # Fallback: one common slack s ≥ 0 in every row, priced ρ·s + s² (reference −ρ/2, weight 1).
         weights, reference = [*weights, 1.0], [*reference, -0.5 * FALLBACK_PENALTY]
         lower, upper = [*lower, 0.0], [*upper, math.inf]
         qp_rows = [(*row, 1.0) for row in qp_rows]
-        x, sigmas, status, used, solver = solve_rows(weights, reference, lower, upper, qp_rows, norms, bounds, rate)
+        x, sigmas, status, used, solver, active = solve_rows(weights, reference, lower, upper, qp_rows, norms, bounds,
+                                                             rate)
         if status != "optimal":
-            return [0.0] * 6 + [nominal[6]], [0.0] * count, (True, False, used, "solver", 0.0, clipped, solver)
+            return [0.0] * 6 + [nominal[6]], [0.0] * count, [False] * count, (True, False, used, "solver", 0.0,
+                                                                              clipped, solver)
         scale = x[motion] if reduce else scale
-        return self._action(x, rotation, scale, nominal), sigmas, (True, False, used, reason, scale, clipped, solver)
+        return self._action(x, rotation, scale, nominal), sigmas, active, (True, False, used, reason, scale, clipped,
+                                                                            solver)
 
     def _project(self, nominal: list[float], row: tuple) -> tuple | None:
         """One row, nominal motion inside the box (full or keep mode): pass-through, or the weighted
@@ -557,7 +560,7 @@ class EllipsoidCBF:
         _, _, coefficient, constant, _, _, norm = row
         residual = sum(map(mul, coefficient, nominal)) + constant  # map stops at the 6 motion entries
         if residual >= 0.0:
-            return nominal[:6] + [nominal[6]], [0.0], (False, True, 0, "none", 1.0, False, "none")
+            return nominal[:], [0.0], [False], (False, True, 0, "none", 1.0, False, "none")
         inverse_weight = self._inverse_weight
         moved = coefficient[:self._motion]
         lam = -residual / (inverse_weight * sum(map(mul, moved, moved)) + norm * norm)
@@ -565,7 +568,7 @@ class EllipsoidCBF:
         x = [value + step * a for value, a in zip(nominal, moved)]
         if not (max(map(abs, x)) <= self.action_bound and lam * norm <= self.max_virtual_rate):
             return None
-        return x + nominal[len(x):], [lam * norm], (True, True, 1, "none", 1.0, False, "closed_form")
+        return x + nominal[len(x):], [lam * norm], [True], (True, True, 1, "none", 1.0, False, "closed_form")
 
     def _action(self, x: list[float], rotation: list[float], scale: float, nominal: list[float]) -> list[float]:
         """The 7-D action from the QP's motion entries (translational: plus the applied rotation s·r)."""
@@ -573,18 +576,17 @@ class EllipsoidCBF:
             return [x[0], x[1], x[2], x[3], x[4], x[5], nominal[6]]
         return [x[0], x[1], x[2], scale * rotation[0], scale * rotation[1], scale * rotation[2], nominal[6]]
 
-    def _obstacle_constants(self, index: int, obstacle: Ellipsoid) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        """(pⱼ, Q̄ⱼ² entries), recomputed only when a different object sits at this list position."""
-        if index < len(self._constants) and self._constants[index][0] is obstacle:
-            return self._constants[index][1], self._constants[index][2]
-        if not isinstance(obstacle, Ellipsoid):
-            raise ValueError(f"obstacles[{index}] must be an Ellipsoid; got {type(obstacle).__name__}")
-        entry = (obstacle, tuple(obstacle.center.tolist()), shape_entries(obstacle))
-        if index < len(self._constants):
-            self._constants[index] = entry
-        else:
-            self._constants.append(entry)
-        return entry[1], entry[2]
+    def _obstacle_constants(self, obstacles: Sequence[Ellipsoid]) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
+        """(pⱼ, Q̄ⱼ² entries) per obstacle, recomputed only for list positions that hold a different object."""
+        cached = self._constants
+        if len(cached) == len(obstacles) and all(map(is_, self._constant_sources, obstacles)):
+            return cached
+        for index, obstacle in enumerate(obstacles):
+            if not isinstance(obstacle, Ellipsoid):
+                raise ValueError(f"obstacles[{index}] must be an Ellipsoid; got {type(obstacle).__name__}")
+        self._constants = [(tuple(obstacle.center.tolist()), shape_entries(obstacle)) for obstacle in obstacles]
+        self._constant_sources = list(obstacles)
+        return self._constants
 
 
 def _frozen(array: np.ndarray) -> np.ndarray:

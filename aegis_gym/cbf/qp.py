@@ -31,7 +31,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
-from operator import eq, ge, mul, neg
+from operator import eq, ge, mul, neg, sub
 
 import daqp
 import numpy as np
@@ -59,6 +59,7 @@ class CBFQPSolution:
             ``"failed"`` (the solver stopped without an acceptable answer).
         rows_used: rows handed to a solver after dropping those that cannot bind.
         solver: ``"none"`` (the box projection of the reference), ``"closed_form"`` or ``"daqp"``.
+        active: (m,) bool, the rows with a non-zero multiplier at the answer (they bind it).
     """
 
     x: np.ndarray
@@ -67,6 +68,7 @@ class CBFQPSolution:
     status: str
     rows_used: int
     solver: str
+    active: np.ndarray
 
 
 def solve_cbf_qp(
@@ -118,9 +120,11 @@ def solve_cbf_qp(
         raise ValueError(f"tangent_norms must be >= 0; got {value_text(tangent_norms)}")
     if np.any(lower > upper):
         raise ValueError(f"lower must be <= upper; got lower {value_text(lower)}, upper {value_text(upper)}")
-    x, sigma, status, used, solver = solve_rows(weights.tolist(), reference.tolist(), lower.tolist(), upper.tolist(),
-                                                rows.tolist(), tangent_norms.tolist(), bounds.tolist(), rate)
-    return CBFQPSolution(np.array(x), np.array(sigma), status == "optimal", status, used, solver)
+    x, sigma, status, used, solver, active = solve_rows(weights.tolist(), reference.tolist(), lower.tolist(),
+                                                        upper.tolist(), rows.tolist(), tangent_norms.tolist(),
+                                                        bounds.tolist(), rate)
+    return CBFQPSolution(np.array(x), np.array(sigma), status == "optimal", status, used, solver,
+                         np.array(active, dtype=bool))
 
 
 def solve_rows(
@@ -136,31 +140,32 @@ def solve_rows(
     """:func:`solve_cbf_qp` on unchecked plain lists (the filter's hot path).
 
     Returns:
-        ``(x, σ, status, rows_used, solver)``.
+        ``(x, σ, status, rows_used, solver, active rows)``.
     """
     count = len(rows)
     start = [lo if r < lo else (hi if r > hi else r) for r, lo, hi in zip(reference, lower, upper)]
     holds = [sum(map(mul, row, start)) >= bound for row, bound in zip(rows, bounds)]
     if all(holds):
-        return start, [0.0] * count, "optimal", 0, "none"
+        return start, [0.0] * count, "optimal", 0, "none", [False] * count
     if all(map(eq, lower, map(neg, upper))):  # a symmetric box (the filter's motion box): min of a·x is −Σ|aⱼ|·upperⱼ
         kept = [i for i, held in enumerate(holds) if not (held and -sum(map(mul, map(abs, rows[i]), upper)) >= bounds[i])]
     else:
         kept = [i for i, held in enumerate(holds) if not (held and _box_minimum(rows[i], lower, upper) >= bounds[i])]
-    sigma = [0.0] * count
+    sigma, active = [0.0] * count, [False] * count
     if len(kept) == 1:
         i = kept[0]
-        y, _ = one_row([*rows[i], tangent_norms[i]], [*weights, 1.0], [*reference, 0.0], [*lower, 0.0],
-                       [*upper, max_virtual_rate], bounds[i])
+        y, lam = one_row([*rows[i], tangent_norms[i]], [*weights, 1.0], [*reference, 0.0], [*lower, 0.0],
+                         [*upper, max_virtual_rate], bounds[i])
         if y is None:
-            return start, sigma, "infeasible", 1, "closed_form"
-        sigma[i] = y.pop()
-        return y, sigma, "optimal", 1, "closed_form"
-    x, kept_sigma, status = _daqp(weights, reference, lower, upper, [rows[i] for i in kept],
-                                  [tangent_norms[i] for i in kept], [bounds[i] for i in kept], max_virtual_rate)
-    for i, value in zip(kept, kept_sigma):
-        sigma[i] = value
-    return x, sigma, status, len(kept), "daqp"
+            return start, sigma, "infeasible", 1, "closed_form", active
+        sigma[i], active[i] = y.pop(), lam > 0.0
+        return y, sigma, "optimal", 1, "closed_form", active
+    x, kept_sigma, status, kept_active = _daqp(weights, reference, lower, upper, [rows[i] for i in kept],
+                                               [tangent_norms[i] for i in kept], [bounds[i] for i in kept],
+                                               max_virtual_rate)
+    for i, value, bound_it in zip(kept, kept_sigma, kept_active):
+        sigma[i], active[i] = value, bound_it
+    return x, sigma, status, len(kept), "daqp", active
 
 
 def one_row(
@@ -227,7 +232,7 @@ def _daqp(
     tangent_norms: list[float],
     bounds: list[float],
     max_virtual_rate: float,
-) -> tuple[list[float], list[float], str]:
+) -> tuple[list[float], list[float], str, list[bool]]:
     """Several rows through DAQP on y = [x, σ]; the answer is checked against every row and bound."""
     size, count = len(weights), len(rows)
     total = size + count
@@ -237,25 +242,24 @@ def _daqp(
     upper_all = [*upper, *[max_virtual_rate] * count]
     lower_all = [*lower, *[0.0] * count]
     linear = np.array([*[-w * r for w, r in zip(weights, reference)], *[0.0] * count])
-    failed = [0.0] * size, [0.0] * count, "failed"
+    failed = [0.0] * size, [0.0] * count, "failed", [False] * count
     try:
-        y, _, flag, _ = daqp.solve(_hessian(tuple(weights), count).copy(), linear, matrix,
+        y, _, flag, info = daqp.solve(_hessian(tuple(weights), count).copy(), linear, matrix,
                                    np.array([*upper_all, *[math.inf] * count]), np.array([*lower_all, *bounds]),
                                    **DAQP_SETTINGS)
     except Exception:  # noqa: BLE001 - a solver crash inside an episode is a failed solve, not an error
         return failed
     if flag == -1:
-        return [0.0] * size, [0.0] * count, "infeasible"
+        return [0.0] * size, [0.0] * count, "infeasible", [False] * count
     values = y.tolist()
     if flag < 1 or not math.isfinite(sum(values)):
         return failed
     tolerance = RESIDUAL_TOLERANCE * (1.0 + max(map(abs, bounds)))
-    box_tolerance = RESIDUAL_TOLERANCE * (1.0 + max(map(abs, values)))
-    if not (all(map(ge, (matrix @ y).tolist(), [bound - tolerance for bound in bounds]))
-            and all(lo - box_tolerance <= v <= hi + box_tolerance for v, lo, hi in zip(values, lower_all, upper_all))):
+    snapped = [lo if v < lo else (hi if v > hi else v) for v, lo, hi in zip(values, lower_all, upper_all)]
+    if (max(map(abs, map(sub, snapped, values))) > RESIDUAL_TOLERANCE * (1.0 + max(map(abs, values)))
+            or not all(map(ge, (matrix @ y).tolist(), [bound - tolerance for bound in bounds]))):
         return failed
-    values = [lo if v < lo else (hi if v > hi else v) for v, lo, hi in zip(values, lower_all, upper_all)]  # ≤ 1e-8 moves
-    return values[:size], values[size:], "optimal"
+    return snapped[:size], snapped[size:], "optimal", [lam != 0.0 for lam in info["lam"][total:].tolist()]
 
 
 @lru_cache(maxsize=64)
