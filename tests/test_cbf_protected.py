@@ -53,6 +53,28 @@ def test_predicted_h_rate_equals_finite_differences_of_the_rigid_motion(kind: st
         np.testing.assert_allclose(body.lever, body.ellipsoid.center - position, atol=1e-15)
 
 
+def test_the_rotation_row_is_zeta_plus_lever_cross_eta_not_the_papers_zeta_r() -> None:
+    """docs/design.md's evidence table: ḣ of a rotation about the EE site, z fixed, by central differences."""
+    cbf = EllipsoidCBF()
+    errors: dict[str, list[float]] = {"ours": [], "paper": []}
+    while len(errors["ours"]) < 200:
+        position = RNG.normal(size=3) * 0.05 + [0.0, 0.0, 1.0]
+        rotation = random_rotation(0.8) @ GRIPPER_DOWN
+        ee = cbf.ee_ellipsoid(position, matrix_to_quat(rotation))
+        obstacle = near_obstacle(ee, 0.01, 0.2)
+        z = (obstacle.center - ee.center) / np.linalg.norm(obstacle.center - ee.center)
+        omega = RNG.normal(size=3)
+        local = ee.to_frame(position, matrix_to_quat(rotation))
+        measured = numerical_h_rate(local, position, rotation, np.concatenate([np.zeros(3), omega]), obstacle, z)
+        if abs(measured) < 1e-4:
+            continue
+        about_site, about_centre = barrier(ee, obstacle, z, pivot=position), barrier(ee, obstacle, z)
+        errors["ours"].append(abs(about_site.dh_dtheta @ omega - measured) / abs(measured))
+        errors["paper"].append(abs(about_centre.dh_dtheta @ (rotation @ omega) - measured) / abs(measured))
+    assert np.median(errors["ours"]) < 1e-7 and np.max(errors["ours"]) < 1e-4
+    assert np.median(errors["paper"]) > 0.5
+
+
 @pytest.mark.parametrize("mode", ["full", "translational"])
 def test_every_row_holds_under_finite_differences_of_the_applied_motion(mode: str) -> None:
     """The filter's certificate checked from outside: for every pair, the numerical ḣ of the rigid motion the applied

@@ -1,4 +1,4 @@
-"""Minimum-volume enclosing ellipsoid (MVEE) of a point cloud (DESIGN.md §4).
+"""Minimum-volume enclosing ellipsoid (MVEE) of a point cloud (docs/design.md, "Ellipsoids").
 
 The MVEE problem ``max log det M s.t. ‖M xᵢ − g‖ ≤ 1`` is solved through its dual, the
 D-optimal design problem, on the convex-hull vertices only (interior points never touch the
