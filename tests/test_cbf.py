@@ -120,7 +120,7 @@ def test_gradients_match_central_finite_differences(with_pivot: bool) -> None:
 
 
 def test_gradients_equal_design_formulas_literally() -> None:
-    """DESIGN.md §5's η, μ, ζ, evaluated as written with explicit matrices."""
+    """The paper's η, μ, ζ (docs/design.md, "The barrier"), evaluated as written with explicit matrices."""
     for _ in range(10):
         ee, obstacle = disjoint_pair()
         z = random_unit()

@@ -90,7 +90,7 @@ GRIPPER = "gripper"
 
 DEFAULT_EE_SEMI_AXES = (0.06, 0.12, 0.11)
 DEFAULT_EE_OFFSET = (0.0, 0.0, -0.08)
-DESIGN_VELOCITY_WEIGHT = 1.0 / 25.0
+PAPER_VELOCITY_WEIGHT = 1.0 / 25.0
 """The paper's weight on u_v and u_ω (the weight on u_z is 1)."""
 
 FALLBACK_PENALTY = 1e6
@@ -296,7 +296,7 @@ class EllipsoidCBF:
         self.max_virtual_rate = positive_float("max_virtual_rate", max_virtual_rate)
         self._inv_semi_axes = tuple((1.0 / semi_axes).tolist())
         self._offset = tuple(self.ee_offset.tolist())
-        self._weight = DESIGN_VELOCITY_WEIGHT / self.gain**2
+        self._weight = PAPER_VELOCITY_WEIGHT / self.gain**2
         self._full = mode == "full"
         self._keep = mode == "translational" and rotation == "keep"
         self._inverse_weight = 1.0 / self._weight

@@ -21,7 +21,7 @@ from typing import NamedTuple
 import numpy as np
 
 from aegis_gym.cbf.barrier import BarrierValue
-from aegis_gym.cbf.filter import DESIGN_VELOCITY_WEIGHT
+from aegis_gym.cbf.filter import PAPER_VELOCITY_WEIGHT
 
 __all__ = ["BACKENDS", "ReferencePair", "ReferenceSolution", "reference_qp"]
 
@@ -97,7 +97,7 @@ def reference_qp(
     if full:
         twist_of_u[3:, 3:] = gain * np.eye(3)
     size = motion + 3 * count
-    weights = np.concatenate([np.full(motion, DESIGN_VELOCITY_WEIGHT), np.ones(3 * count)])
+    weights = np.concatenate([np.full(motion, PAPER_VELOCITY_WEIGHT), np.ones(3 * count)])
     reference = np.concatenate([ee_rotation.T @ action[:3] / gain, action[3:motion] / gain]
                                + [k * pair.value.dh_dz for pair in pairs])
     rows = np.zeros((count, size))  # rows @ u + constants (+ turns·s) ≥ 0
@@ -141,7 +141,7 @@ def reference_qp(
         return ReferenceSolution(applied(u, 1.0), True, 1.0, 0.0)
 
     solver = _cvxpy_solver(backend)
-    scale_weight = DESIGN_VELOCITY_WEIGHT * float(kept @ kept) / gain**2
+    scale_weight = PAPER_VELOCITY_WEIGHT * float(kept @ kept) / gain**2
     u = _solve(weights, reference, rows, constants + turns, limits, limit_bounds, solver)
     if u is not None:
         return ReferenceSolution(applied(u, 1.0), True, 0.0 if rotation == "zero" and not full else 1.0, 0.0)
