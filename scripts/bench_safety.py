@@ -1,4 +1,4 @@
-"""Benchmark of the safety core: CBF filter steps, the bounded multi-row QP and MVEE, each against a generic-solver reference.
+"""Benchmark of the safety core: CBF filter steps, the bounded multi-row QP, MVEE, each against a generic reference.
 
 Prints ONE JSON object.
 
@@ -113,7 +113,8 @@ def reference_times(states: list, mode: str, backend: str, limit: int) -> list[f
     for _, action, position, quat, obstacles, z_before, cbf in states[:limit]:
         start = time.perf_counter()
         ee = cbf.ee_ellipsoid(position, quat)
-        pairs = [ReferencePair(barrier(ee, obstacle, z, pivot=position), z) for obstacle, z in zip(obstacles, z_before[0])]
+        pairs = [ReferencePair(barrier(ee, obstacle, z, pivot=position), z)
+                 for obstacle, z in zip(obstacles, z_before[0])]
         try:
             reference_qp(action, ee.rotation, pairs, mode=mode, backend=backend)
         except RuntimeError:  # qpsolvers found no answer on a step the filter solved: not timed
@@ -219,7 +220,8 @@ def bench_whole_robot(quick: bool, rng: np.random.Generator) -> dict:
         bodies = [ProtectedEllipsoid.attached("gripper", gripper_local, position, quat),
                   ProtectedEllipsoid.attached("carried_object", carried_local, position, quat)]
         for name, local, offset, twist_map in zip(LINKS, link_locals, link_offsets, twist_maps):
-            bodies.append(ProtectedEllipsoid.attached(name, local, position + offset, quat, twist_map, np.full(6, 0.01)))
+            bodies.append(ProtectedEllipsoid.attached(name, local, position + offset, quat, twist_map,
+                                                      np.full(6, 0.01)))
         built = time.perf_counter()
         safe, report = cbf.filter_protected(action, bodies, obstacles)
         done = time.perf_counter()
@@ -325,7 +327,8 @@ def main() -> None:
         "targets": {
             "filter_one_obstacle_median_us": FILTER_TARGET_US,
             "filter_one_obstacle_worst_mode_median_us": max(stats["median"] for stats in one_obstacle),
-            "filter_one_obstacle_worst_mode_best_block_median_us": max(stats["best_block_median"] for stats in one_obstacle),
+            "filter_one_obstacle_worst_mode_best_block_median_us": max(stats["best_block_median"]
+                                                                       for stats in one_obstacle),
             "filter_one_obstacle_met": bool(max(stats["median"] for stats in one_obstacle) <= FILTER_TARGET_US),
             "multi_row_8_median_us": MULTI_ROW_TARGET_US,
             "multi_row_8_worst_mode_median_us": max(stats["median"] for stats in eight_rows),

@@ -62,7 +62,8 @@ def test_one_row_walks_past_the_bounds_it_meets() -> None:
     assert lam == pytest.approx(0.7)
     y, lam = one_row([1.0, -2.0], [1.0, 1.0], [0.0, 0.0], [-1.0, -1.0], [1.0, 1.0], 3.0)  # exactly the corner
     np.testing.assert_allclose(y, [1.0, -1.0], atol=1e-15)
-    assert one_row([1.0, -2.0], [1.0, 1.0], [0.0, 0.0], [-1.0, -1.0], [1.0, 1.0], 3.0 + 1e-9) == (None, pytest.approx(np.nan, nan_ok=True))
+    y, lam = one_row([1.0, -2.0], [1.0, 1.0], [0.0, 0.0], [-1.0, -1.0], [1.0, 1.0], 3.0 + 1e-9)  # just past it
+    assert y is None and np.isnan(lam)
 
 
 @pytest.mark.parametrize("count", [1, 2, 3, 5, 8, 12])
@@ -143,7 +144,8 @@ def test_filter_matches_the_reference_on_random_row_sets(mode: str, rotation: st
             bodies, obstacles = overlapping_scene(bodies_count, obstacle_count)
         else:
             bodies, _ = random_bodies(bodies_count)
-            obstacles = [near_obstacle(bodies[int(RNG.integers(bodies_count))].ellipsoid) for _ in range(obstacle_count)]
+            obstacles = [near_obstacle(bodies[int(RNG.integers(bodies_count))].ellipsoid)
+                         for _ in range(obstacle_count)]
         cbf = EllipsoidCBF(mode=mode, rotation=rotation, margin=0.001)
         action = np.concatenate([RNG.uniform(-1.2, 1.2, 6), [0.4]])
         ee_rotation = axis_angle_to_matrix(RNG.normal(size=3))  # the reference's u_v frame: any rotation

@@ -148,7 +148,8 @@ def solve_rows(
     if all(holds):
         return start, [0.0] * count, "optimal", 0, "none", [False] * count
     if all(map(eq, lower, map(neg, upper))):  # a symmetric box (the filter's motion box): min of a·x is −Σ|aⱼ|·upperⱼ
-        kept = [i for i, held in enumerate(holds) if not (held and -sum(map(mul, map(abs, rows[i]), upper)) >= bounds[i])]
+        kept = [i for i, held in enumerate(holds)
+                if not (held and -sum(map(mul, map(abs, rows[i]), upper)) >= bounds[i])]
     else:
         kept = [i for i, held in enumerate(holds) if not (held and _box_minimum(rows[i], lower, upper) >= bounds[i])]
     sigma, active = [0.0] * count, [False] * count

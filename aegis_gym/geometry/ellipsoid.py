@@ -116,7 +116,7 @@ class Ellipsoid:
                          semi_axes=self.semi_axes)
 
     def to_frame(self, position: np.ndarray, quat_xyzw: np.ndarray) -> Ellipsoid:
-        """This world ellipsoid in the coordinates of a frame at ``position``, ``quat_xyzw`` (inverse of :meth:`from_frame`).
+        """This world ellipsoid in the coordinates of the frame at ``position``, ``quat_xyzw`` (:meth:`from_frame`'s inverse).
 
         Example:
             >>> grasped = Ellipsoid.sphere([0.5, 0.2, 0.9], 0.04)
