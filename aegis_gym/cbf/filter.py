@@ -194,7 +194,7 @@ class FilterReport:
         binding: the ``(name, obstacle index)`` pairs whose rows bind the applied action (a
             non-zero multiplier in the QP that gave it; in a fallback, the rows at the worst
             violation); empty when the filter did not intervene.
-        rows_used: rows handed to the QP solver after the rows that cannot bind were dropped.
+        rows_used: rows handed to the QP solver (1 when the other rows cannot bind anywhere in the box).
         fallback: one of :data:`FALLBACKS` (``"none"`` when ``feasible``).
         rotation_scale: the share s of the nominal rotation applied in translational keep mode
             (1.0 unless it had to be reduced; 0.0 with ``rotation="zero"``; 1.0 in full mode,
@@ -508,18 +508,19 @@ class EllipsoidCBF:
         if self._full:
             reference, rotation, scale = nominal[:6], _NO_ROTATION, 1.0
             constants = [row[3] for row in rows]
+            qp_rows = [row[2] for row in rows]
         else:
             reference = nominal[:3]
             rotation = [min(max(value, -bound), bound) for value in nominal[3:6]] if keep else _NO_ROTATION
             r0, r1, r2 = rotation
             scale = 1.0 if keep else 0.0
             constants = [beta + c[3] * r0 + c[4] * r1 + c[5] * r2 for (_, _, c, beta, *_) in rows]
+            qp_rows = [row[2][:3] for row in rows]
         clipped = not max(map(abs, nominal[:6] if self._full or keep else reference)) <= bound
         if not math.isfinite(sum(constants) + sum([sum(row[2]) + row[6] for row in rows])):
             return [0.0] * 6 + [nominal[6]], [0.0] * count, [False] * count, (True, False, 0, "numerical", 0.0,
                                                                               clipped, "none")
         weights, lower, upper = self._box
-        qp_rows = [row[2][:motion] for row in rows]
         norms = [row[6] for row in rows]
         bounds = [-beta for beta in constants]
         rate = self.max_virtual_rate

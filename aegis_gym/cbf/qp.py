@@ -14,10 +14,11 @@ is row i's own virtual-vector slack, so the row matrix is [C | diag(t)].
   the row; otherwise a walk over the sorted breakpoints solves φ(λ) = b; the row is infeasible
   exactly when sup φ = Σ aⱼ·(upperⱼ if aⱼ > 0 else lowerⱼ) < b.
 - **Several rows**: the box projection of the reference (σ = 0) is the answer when it satisfies
-  every row. Otherwise rows that hold everywhere in the box (min over the box of cᵢ·x ≥ bᵢ)
-  cannot bind and are dropped, exactly (their σᵢ stays 0); one remaining row is solved exactly,
-  more go to DAQP (a dual active-set solver, called through its own Python API, which costs a
-  few microseconds where a generic front end costs tens). DAQP's answer is accepted only when
+  every row. When exactly one row fails there and every other row holds everywhere in the box
+  (min over the box of cᵢ·x ≥ bᵢ: it cannot bind), that row alone is solved exactly. Otherwise all
+  rows go to DAQP (a dual active-set solver, called through its own Python API, which costs a
+  few microseconds where a generic front end costs tens); an inactive row costs DAQP about as
+  much as testing whether it could be dropped, so no other rows are dropped. DAQP's answer is accepted only when
   every row and bound holds to :data:`RESIDUAL_TOLERANCE`; entries that overshoot a bound by
   rounding are then set onto it, so an answer never leaves the box.
 
@@ -31,7 +32,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
-from operator import eq, ge, mul, neg, sub
+from operator import ge, mul, sub
 
 import daqp
 import numpy as np
@@ -57,7 +58,7 @@ class CBFQPSolution:
         found: an answer satisfying every row and bound was computed.
         status: ``"optimal"``, ``"infeasible"`` (no point of the box satisfies the rows) or
             ``"failed"`` (the solver stopped without an acceptable answer).
-        rows_used: rows handed to a solver after dropping those that cannot bind.
+        rows_used: rows handed to a solver (1 when the others cannot bind, see above).
         solver: ``"none"`` (the box projection of the reference), ``"closed_form"`` or ``"daqp"``.
         active: (m,) bool, the rows with a non-zero multiplier at the answer (they bind it).
     """
@@ -147,26 +148,19 @@ def solve_rows(
     holds = [sum(map(mul, row, start)) >= bound for row, bound in zip(rows, bounds)]
     if all(holds):
         return start, [0.0] * count, "optimal", 0, "none", [False] * count
-    if all(map(eq, lower, map(neg, upper))):  # a symmetric box (the filter's motion box): min of a·x is −Σ|aⱼ|·upperⱼ
-        kept = [i for i, held in enumerate(holds)
-                if not (held and -sum(map(mul, map(abs, rows[i]), upper)) >= bounds[i])]
-    else:
-        kept = [i for i, held in enumerate(holds) if not (held and _box_minimum(rows[i], lower, upper) >= bounds[i])]
-    sigma, active = [0.0] * count, [False] * count
-    if len(kept) == 1:
-        i = kept[0]
-        y, lam = one_row([*rows[i], tangent_norms[i]], [*weights, 1.0], [*reference, 0.0], [*lower, 0.0],
-                         [*upper, max_virtual_rate], bounds[i])
-        if y is None:
-            return start, sigma, "infeasible", 1, "closed_form", active
-        sigma[i], active[i] = y.pop(), lam > 0.0
-        return y, sigma, "optimal", 1, "closed_form", active
-    x, kept_sigma, status, kept_active = _daqp(weights, reference, lower, upper, [rows[i] for i in kept],
-                                               [tangent_norms[i] for i in kept], [bounds[i] for i in kept],
-                                               max_virtual_rate)
-    for i, value, bound_it in zip(kept, kept_sigma, kept_active):
-        sigma[i], active[i] = value, bound_it
-    return x, sigma, status, len(kept), "daqp", active
+    failing = [i for i, held in enumerate(holds) if not held]
+    if len(failing) == 1:  # the others may all hold in the whole box: then they cannot bind
+        i = failing[0]
+        if all(_box_minimum(rows[j], lower, upper) >= bounds[j] for j in range(count) if j != i):
+            sigma, active = [0.0] * count, [False] * count
+            y, lam = one_row([*rows[i], tangent_norms[i]], [*weights, 1.0], [*reference, 0.0], [*lower, 0.0],
+                             [*upper, max_virtual_rate], bounds[i])
+            if y is None:
+                return start, sigma, "infeasible", 1, "closed_form", active
+            sigma[i], active[i] = y.pop(), lam > 0.0
+            return y, sigma, "optimal", 1, "closed_form", active
+    x, sigma, status, active = _daqp(weights, reference, lower, upper, rows, tangent_norms, bounds, max_virtual_rate)
+    return x, sigma, status, count, "daqp", active
 
 
 def one_row(
@@ -273,7 +267,10 @@ def _hessian(weights: tuple[float, ...], count: int) -> np.ndarray:
 
 def _box_minimum(row: Sequence[float], lower: Sequence[float], upper: Sequence[float]) -> float:
     """min over the box of row·y (``-inf`` when the box is open in a direction the row sees)."""
-    return sum(a * (lo if a > 0.0 else hi) for a, lo, hi in zip(row, lower, upper) if a != 0.0)
+    value = sum(map(min, map(mul, row, lower), map(mul, row, upper)))
+    if value == value:
+        return value
+    return sum(a * (lo if a > 0.0 else hi) for a, lo, hi in zip(row, lower, upper) if a != 0.0)  # 0·inf gave NaN
 
 
 def _bound_array(name: str, value: object, size: int) -> np.ndarray:
