@@ -255,3 +255,19 @@ def test_translational_keep_never_lets_the_rotation_break_the_condition() -> Non
         translation_only = value.dh_dp @ action[:3] + cbf.k * tangent @ tangent + cbf.alpha * value.h
         broken_before += translation_only >= 0.0 and translation_only + value.dh_dtheta @ action[3:6] < -1e-9
     assert checked == 400 and broken_before >= 4
+
+
+def test_a_solver_failure_stops_the_motion_and_is_reported(monkeypatch) -> None:
+    """DAQP raising inside an episode: no exception escapes, the motion stops, ``fallback == "solver"``."""
+    import aegis_gym.cbf.qp as qp_module
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("solver crashed")
+
+    monkeypatch.setattr(qp_module.daqp, "solve", broken)
+    cbf = EllipsoidCBF()
+    position, quat = np.array([0.0, 0.0, 0.92]), matrix_to_quat(GRIPPER_DOWN)
+    obstacles = [Ellipsoid.sphere([0.13, 0.0, 1.0], 0.05), Ellipsoid.sphere([0.0, 0.19, 1.0], 0.05)]  # both 2 cm
+    safe, report = cbf.filter(np.array([1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.5]), position, quat, obstacles)
+    assert not report.feasible and report.fallback == "solver" and report.intervened
+    np.testing.assert_array_equal(safe, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5])

@@ -237,24 +237,27 @@ def _daqp(
     upper_all = [*upper, *[max_virtual_rate] * count]
     lower_all = [*lower, *[0.0] * count]
     linear = np.array([*[-w * r for w, r in zip(weights, reference)], *[0.0] * count])
-    failed = [0.0] * size, [0.0] * count, "failed", [False] * count
     try:
         y, _, flag, info = daqp.solve(_hessian(tuple(weights), count).copy(), linear, matrix,
-                                   np.array([*upper_all, *[math.inf] * count]), np.array([*lower_all, *bounds]),
-                                   **DAQP_SETTINGS)
+                                      np.array([*upper_all, *[math.inf] * count]), np.array([*lower_all, *bounds]),
+                                      **DAQP_SETTINGS)
     except Exception:  # noqa: BLE001 - a solver crash inside an episode is a failed solve, not an error
-        return failed
+        return _no_answer(size, count, "failed")
     if flag == -1:
-        return [0.0] * size, [0.0] * count, "infeasible", [False] * count
+        return _no_answer(size, count, "infeasible")
     values = y.tolist()
     if flag < 1 or not math.isfinite(sum(values)):
-        return failed
+        return _no_answer(size, count, "failed")
     tolerance = RESIDUAL_TOLERANCE * (1.0 + max(map(abs, bounds)))
     snapped = [lo if v < lo else (hi if v > hi else v) for v, lo, hi in zip(values, lower_all, upper_all)]
     if (max(map(abs, map(sub, snapped, values))) > RESIDUAL_TOLERANCE * (1.0 + max(map(abs, values)))
             or not all(map(ge, (matrix @ y).tolist(), [bound - tolerance for bound in bounds]))):
-        return failed
+        return _no_answer(size, count, "failed")
     return snapped[:size], snapped[size:], "optimal", [lam != 0.0 for lam in info["lam"][total:].tolist()]
+
+
+def _no_answer(size: int, count: int, status: str) -> tuple[list[float], list[float], str, list[bool]]:
+    return [0.0] * size, [0.0] * count, status, [False] * count
 
 
 @lru_cache(maxsize=64)
