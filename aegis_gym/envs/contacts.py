@@ -27,6 +27,7 @@ Example:
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 OWNER_KINDS = ("gripper", "arm", "object", "obstacle", "pedestal", "fixture", "world")
@@ -34,9 +35,6 @@ OWNER_KINDS = ("gripper", "arm", "object", "obstacle", "pedestal", "fixture", "w
 
 OTHER, WATCHED, IMMOBILE = 0, 1, -4
 """Per-geom codes: a pair's sum is > 0 exactly when one or both geoms are watched and none is immobile."""
-
-_EMPTY = np.zeros((0, 3), dtype=np.int64)
-_EMPTY.flags.writeable = False
 
 
 class SubstepContactLog:
@@ -51,28 +49,35 @@ class SubstepContactLog:
         if codes.ndim != 1 or not np.isin(codes, (OTHER, WATCHED, IMMOBILE)).all():
             raise ValueError(f"geom_codes must be a 1-D array of OTHER/WATCHED/IMMOBILE codes, got {codes!r}")
         self._codes = codes.astype(np.int8)
-        self._chunks: list[np.ndarray] = []
+        self._rows = np.empty((256, 3), dtype=np.int64)
+        self._count = 0
 
     def clear(self) -> None:
         """Forget every recorded contact (the start of a control step, a reset)."""
-        self._chunks.clear()
+        self._count = 0
 
     def record(self, substep: int, geom_pairs: np.ndarray) -> None:
         """Keep the relevant rows of ``geom_pairs`` ((ncon, 2) geom ids) seen after ``substep``."""
-        if len(geom_pairs) == 0:
-            return
-        keep = self._codes[geom_pairs].sum(axis=1) > 0
-        if keep.any():
-            pairs = geom_pairs[keep]
-            chunk = np.empty((len(pairs), 3), dtype=np.int64)
-            chunk[:, 0] = substep
-            chunk[:, 1:] = pairs
-            self._chunks.append(chunk)
+        needed = self._count + len(geom_pairs)
+        if needed > len(self._rows):
+            grown = np.empty((max(needed, 2 * len(self._rows)), 3), dtype=np.int64)
+            grown[: self._count] = self._rows[: self._count]
+            self._rows = grown
+        self._count = _append_kept(self._codes, geom_pairs, substep, self._rows, self._count)
 
     def rows(self) -> np.ndarray:
-        """(n, 3) int64 rows in substep order; an empty (0, 3) array when nothing was kept."""
-        if not self._chunks:
-            return _EMPTY
-        if len(self._chunks) > 1:
-            self._chunks[:] = [np.concatenate(self._chunks)]
-        return self._chunks[0]
+        """(n, 3) int64 rows in substep order (a copy); an empty (0, 3) array when nothing was kept."""
+        return self._rows[: self._count].copy()
+
+
+@numba.njit(cache=True)
+def _append_kept(codes, geom_pairs, substep, rows, count):
+    """Append ``(substep, g1, g2)`` for each pair whose code sum is > 0; the new row count."""
+    for i in range(geom_pairs.shape[0]):
+        first, second = geom_pairs[i, 0], geom_pairs[i, 1]
+        if codes[first] + codes[second] > 0:
+            rows[count, 0] = substep
+            rows[count, 1] = first
+            rows[count, 2] = second
+            count += 1
+    return count

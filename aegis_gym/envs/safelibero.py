@@ -9,6 +9,16 @@ file exactly, then runs ``wait_steps`` (20) simulator steps with ``[0, 0, 0, 0, 
 policy then acts until the BDDL goal holds (``terminated``) or the suite horizon (300 policy steps;
 550 for ``long``) is reached (``truncated``). Collisions never end an episode.
 
+Stepping: by default (``fast=True``) each control step runs robosuite 1.4's OSC_POSE control law on
+MuJoCo directly (:mod:`aegis_gym.envs.stepping`): the same torques, physics and trajectory as
+robosuite's own loop, bit for bit, without its redundant forward passes. ``fast=False`` steps
+through robosuite's ``env.step`` (the reference).
+
+Observations are sampled as robosuite's observables sample them (:class:`~aegis_gym.envs.stepping.
+SamplingClock`): once per control step, at the substep where each observable's 1/20 s timer
+restarts (after reset, two substeps before the end of the step for the robot state and one before
+the end for the cameras), so a policy sees exactly what it would see through robosuite.
+
 Image orientation: observation images (``<camera>_image``, ``_depth``, ``_segmentation``) are
 exactly robosuite's (OpenGL convention, upside down), so every published VLA preprocessing
 (openpi, OpenVLA-OFT: rotate 180°) applies verbatim. The scene interface
@@ -17,6 +27,7 @@ exactly robosuite's (OpenGL convention, upside down), so every published VLA pre
 
 from __future__ import annotations
 
+import copy
 import functools
 import os
 from pathlib import Path
@@ -29,11 +40,12 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from aegis_gym.envs import datapack
+from aegis_gym.envs import datapack, reset_cache, stepping
 from aegis_gym.envs.actions import check_pose_action
 from aegis_gym.envs.contacts import IMMOBILE, OTHER, WATCHED, SubstepContactLog
 from aegis_gym.envs.robot import ArmKinematics, LinkKinematics, body_points, held_object
 from aegis_gym.envs.scene import CameraFrame
+from aegis_gym.envs.stepping import OscPoseStepper, SamplingClock
 
 CAMERAS = ("agentview", "robot0_eye_in_hand", "backview")
 WAIT_ACTION = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
@@ -41,6 +53,8 @@ FIXTURE_SEED = 0
 PLACEMENT_RETRIES = 100
 _MJ_OBJ_GEOM = 5  # mujoco.mjtObj.mjOBJ_GEOM
 SUPPORT_NORMAL_Z = np.cos(np.deg2rad(45.0))  # a resting contact's normal is within 45° of vertical
+_INTEGRATION_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+_STEPPING_CODE_DIGEST = reset_cache.code_digest(Path(__file__), Path(stepping.__file__))
 
 
 def _camera_shape(camera_size: int | tuple[int, int], name: str) -> tuple[int, int]:
@@ -92,6 +106,12 @@ class SafeLiberoEnv(gym.Env):
         wait_steps: dummy steps after loading the init state; ``None`` = the pack's (20).
         data_root: the SafeLIBERO data pack; ``None`` = ``$AEGIS_SAFELIBERO_ROOT`` or the default dir.
         render_mode: ``None`` or ``"rgb_array"`` (upright agent view, ``scene_camera_size``).
+        fast: step robosuite's control law on MuJoCo directly (default; identical results) instead
+            of through robosuite's ``env.step`` (``False``: the reference, about 4× slower).
+        post_wait_cache: (fast path) reuse the state after an episode's wait steps when the same
+            episode is reset again, instead of running the wait (:mod:`aegis_gym.envs.reset_cache`).
+        cache_dir: also keep those states in this directory, shared by every env and process that
+            uses it; ``None`` = ``$AEGIS_GYM_CACHE_DIR`` if set, else in memory only.
 
     Example:
         >>> import gymnasium as gym, aegis_gym  # doctest: +SKIP
@@ -120,6 +140,9 @@ class SafeLiberoEnv(gym.Env):
         wait_steps: int | None = None,
         data_root: str | os.PathLike | None = None,
         render_mode: str | None = None,
+        fast: bool = True,
+        post_wait_cache: bool = True,
+        cache_dir: str | os.PathLike | None = None,
     ) -> None:
         datapack.validate_scenario_args(suite, task, level)
         cameras = tuple(cameras or ())
@@ -148,12 +171,20 @@ class SafeLiberoEnv(gym.Env):
         self.horizon = int(horizon) if horizon is not None else self.scenario.horizon
         self.wait_steps = int(wait_steps) if wait_steps is not None else int(self.benchmark["episode"]["wait_steps"])
         self.render_mode = render_mode
+        self.fast = bool(fast)
+        cache_dir = cache_dir if cache_dir is not None else os.environ.get(reset_cache.CACHE_DIR_VAR) or None
+        self._post_wait = reset_cache.PostWaitCache(cache_dir) if post_wait_cache and self.fast else None
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(7,), dtype=np.float32)
         self.observation_space = self._make_observation_space()
 
         self._sim_env = None
         self._scene: SafeLiberoScene | None = None
+        self._stepper: OscPoseStepper | None = None
+        self._sampler: _ObservationSampler | None = None
+        self._on_substep = _ignore
+        self._fresh_controller = None
+        self._model_digest = ""
         self._episode = -1
         self._steps = 0
         self._instruction = ""
@@ -188,15 +219,13 @@ class SafeLiberoEnv(gym.Env):
         problem_cls = libero_compat.problem_class_with_camera(
             self.scenario.bddl_path, "backview", backview["pos"], backview["quat"]
         )
-        h, w = self.camera_shape
-        render_cams = list(self.cameras) if self.cameras and (self.rgb or self.depth or self.segmentation) else []
         self._sim_env = _seeded_with_retries(
             problem_cls,
             bddl_file_name=str(self.scenario.bddl_path),
             robots=["Panda"],
             initialization_noise=None,  # as LIBERO: the OSC nullspace target stays deterministic
             controller_configs=robosuite.load_controller_config(default_controller="OSC_POSE"),
-            use_camera_obs=bool(render_cams),
+            use_camera_obs=False,  # observation images are rendered here, when they are sampled
             has_renderer=False,
             has_offscreen_renderer=self.offscreen,
             render_camera=None,
@@ -204,11 +233,6 @@ class SafeLiberoEnv(gym.Env):
             horizon=10**9,
             ignore_done=True,
             hard_reset=False,
-            camera_names=render_cams or "agentview",
-            camera_heights=h,
-            camera_widths=w,
-            camera_depths=self.depth,
-            camera_segmentations="element" if self.segmentation else None,
         )
         model = self._sim_env.sim.model
         if not self.shadows:
@@ -217,7 +241,9 @@ class SafeLiberoEnv(gym.Env):
             model.mat_reflectance[:] = 0.0
         self._instruction = libero_compat.instruction(self.scenario.bddl_path)
         self._scene = SafeLiberoScene(self)
-        self._record_substeps_of_robosuite_loop()
+        self._sampler = _ObservationSampler(self)
+        self._stepper = OscPoseStepper(self._sim_env) if self.fast else None
+        self._call_back_from_robosuite_loop()
         expected = 1 + model.nq + model.nv
         if self.init_states.shape[1] != expected:
             raise datapack.DataPackError(
@@ -225,20 +251,19 @@ class SafeLiberoEnv(gym.Env):
                 f"flattened state has {expected}; the obstacle assets of the pack do not match its init files"
             )
 
-    def _record_substeps_of_robosuite_loop(self) -> None:
-        """Feed the scene's substep contact log from robosuite's own stepping loop.
+    def _call_back_from_robosuite_loop(self) -> None:
+        """Run :attr:`_on_substep` after every physics substep of robosuite's own loop (``fast=False``).
 
         robosuite's ``step`` calls ``_update_observables()`` right after every ``sim.step()``; this
-        instance's method is wrapped so the scene sees each physics substep (forced updates, made
-        outside the loop, are not substeps).
+        instance's method is wrapped so the env sees each substep as the fast path does (forced
+        updates, made outside the loop, are not substeps).
         """
         update_observables = self._sim_env._update_observables
-        scene = self._scene
 
         def _update_observables(force: bool = False) -> None:
             update_observables(force)
             if not force:
-                scene.after_substep()
+                self._on_substep()
 
         self._sim_env._update_observables = _update_observables
 
@@ -279,44 +304,133 @@ class SafeLiberoEnv(gym.Env):
             raise ValueError(f"unknown episode {episode!r}; valid episodes: 0..{n - 1}")
         scene = self.scene
         sim_env = self._sim_env
-        # Nothing rendered before the wait steps end is ever seen: skip rendering until then.
-        self._set_camera_observables(False)
-        try:
-            _seeded_with_retries(sim_env.reset)
-            data = sim_env.sim.data
-            # Solver warm start and leftover controls are not part of the flattened state; clearing them
-            # makes two resets to the same episode bit-identical.
-            for buffer in (data.qacc_warmstart, data.ctrl, data.qfrc_applied, data.xfrc_applied, data.act):
-                buffer[...] = 0.0
-            # robosuite never resets the gripper's rate-limited command; a fresh env starts it at zero.
-            gripper = sim_env.robots[0].gripper
-            gripper.current_action = np.zeros_like(gripper.current_action)
-            sim_env.sim.set_state_from_flattened(self.init_states[int(episode)])
-            sim_env.sim.forward()
-            sim_env._check_success()
-            sim_env._post_process()
-            for _ in range(self.wait_steps):
-                sim_env.step(WAIT_ACTION)
-        finally:
-            self._set_camera_observables(True)
+        sampler = self._sampler
+        self._reset_simulator()
+        sampler.robosuite_reset()
+        sim = sim_env.sim
+        sim.set_state_from_flattened(self.init_states[int(episode)])
+        sim.forward()
+        sim_env._check_success()
+        sim_env._post_process()
+        key = self._post_wait_key(int(episode))
+        cached = self._post_wait.get(key) if key else None
+        if cached is None:
+            self._run_wait_steps()
+        else:
+            self._restore_post_wait(cached)
+        mujoco.mj_forward(sim.model._model, sim.data._data)  # the scene and the observation read a consistent state
+        if key and cached is None:
+            self._post_wait.put(key, self._capture_post_wait())
         scene.make_render_context_current()
-        sim_env._update_observables(force=True)
-        raw = sim_env._get_observations(force_update=True)
+        if not self.fast:  # robosuite's observables take the same two forced samples (same timers)
+            sim_env._update_observables(force=True)
+            sim_env._get_observations(force_update=True)
+        sampler.after_wait()
         self._episode = int(episode)
         self._steps = 0
         scene.mark_episode_start()
-        obs = self._observation(raw)
-        return obs, self._info(bool(sim_env._check_success()))
+        return sampler.observation(), self._info(bool(sim_env._check_success()))
+
+    def _reset_simulator(self) -> None:
+        """robosuite's ``reset``, then a clean slate for everything the flattened state does not hold.
+
+        The fast path runs robosuite's reset once. Afterwards it reproduces its effect directly:
+        ``mj_resetData``, a copy of the controller robosuite builds at reset (its goal, nullspace
+        target and the readings it takes then), the env's step counters. robosuite's own reset spends
+        about 0.4 s in ``mj_forward`` calls on the objects' overlapping default poses; what it places
+        (fixture poses, seeded) is the same at every reset, and the init row overwrites the rest.
+        """
+        sim_env = self._sim_env
+        if self._fresh_controller is None:
+            _seeded_with_retries(sim_env.reset)
+            if self.fast:
+                self._fresh_controller = _clone_controller(sim_env.robots[0].controller)
+                self._model_digest = reset_cache.model_digest(sim_env.sim.model._model)
+        else:
+            mujoco.mj_resetData(sim_env.sim.model._model, sim_env.sim.data._data)
+            sim_env.robots[0].controller = _clone_controller(self._fresh_controller)
+            sim_env.timestep, sim_env.cur_time, sim_env.done = 0, 0, False
+        data = sim_env.sim.data
+        # Solver warm start and leftover controls are not part of the flattened state; clearing them
+        # makes two resets to the same episode bit-identical.
+        for buffer in (data.qacc_warmstart, data.ctrl, data.qfrc_applied, data.xfrc_applied, data.act):
+            buffer[...] = 0.0
+        # robosuite never resets the gripper's rate-limited command; a fresh env starts it at zero.
+        gripper = sim_env.robots[0].gripper
+        gripper.current_action = np.zeros_like(gripper.current_action)
+
+    def _run_wait_steps(self) -> None:
+        self._sampler.begin_step(images=False)
+        self._on_substep = self._sampler.tick
+        try:
+            for _ in range(self.wait_steps):
+                self._control_step(WAIT_ACTION)
+        finally:
+            self._on_substep = _ignore
+
+    def _post_wait_key(self, episode: int) -> str:
+        """The post-wait cache key of ``episode`` (``""``: no cache for this env, or no wait)."""
+        if self._post_wait is None or self.wait_steps == 0:
+            return ""
+        scenario = self.scenario
+        return reset_cache.post_wait_key(
+            scenario=(scenario.suite, scenario.task, scenario.level), episode=episode,
+            init_row=self.init_states[episode], wait_steps=self.wait_steps, model=self._model_digest,
+            code=_STEPPING_CODE_DIGEST,
+        )
+
+    def _capture_post_wait(self) -> reset_cache.PostWaitState:
+        sim_env = self._sim_env
+        model, data = sim_env.sim.model._model, sim_env.sim.data._data
+        state = np.empty(mujoco.mj_stateSize(model, _INTEGRATION_STATE))
+        mujoco.mj_getState(model, data, state, _INTEGRATION_STATE)
+        controller = sim_env.robots[0].controller
+        return reset_cache.PostWaitState(state, np.array(controller.goal_pos), np.array(controller.goal_ori),
+                                         np.array(sim_env.robots[0].gripper.current_action))
+
+    def _restore_post_wait(self, entry: reset_cache.PostWaitState) -> None:
+        """Leave the env as running the wait steps would (the caller runs ``mj_forward``)."""
+        sim_env = self._sim_env
+        mujoco.mj_setState(sim_env.sim.model._model, sim_env.sim.data._data, entry.integration_state,
+                           _INTEGRATION_STATE)
+        controller = sim_env.robots[0].controller
+        controller.goal_pos, controller.goal_ori = entry.goal_pos.copy(), entry.goal_ori.copy()
+        controller.new_update = True
+        sim_env.robots[0].gripper.current_action = entry.gripper_action.copy()
+        for _ in range(self.wait_steps):
+            sim_env.timestep += 1
+            sim_env.cur_time += sim_env.control_timestep
+        for _ in range(self.wait_steps * self._stepper.substeps):
+            self._sampler.tick()
+        sim_env._post_process()
 
     def step(self, action):
         action = self._check_action(action)
-        self._scene.make_render_context_current()
-        self._scene.begin_control_step()
-        raw, _, _, _ = self._sim_env.step(action)
+        scene = self._scene
+        scene.make_render_context_current()
+        scene.begin_control_step()
+        self._sampler.begin_step(images=True)
+        self._on_substep = self._after_substep
+        try:
+            self._control_step(action)
+        finally:
+            self._on_substep = _ignore
         self._steps += 1
         success = bool(self._sim_env._check_success())
         truncated = self._steps >= self.horizon and not success
-        return self._observation(raw), float(success), success, truncated, self._info(success)
+        return self._sampler.observation(), float(success), success, truncated, self._info(success)
+
+    def _control_step(self, action: np.ndarray) -> None:
+        """One control step (25 substeps) with ``self._on_substep`` after each substep."""
+        if self._stepper is None:
+            self._sim_env.step(action)
+            return
+        self._stepper.step(action, self._on_substep)
+        self._sim_env._post_process()  # robosuite's _post_action: LIBERO's object-state tracking
+
+    def _after_substep(self) -> None:
+        self._scene.after_substep()
+        self._sampler.tick()
 
     def render(self):
         if self.render_mode != "rgb_array":
@@ -335,26 +449,6 @@ class SafeLiberoEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         return check_pose_action(action)
 
-    def _set_camera_observables(self, enabled: bool) -> None:
-        for name, observable in self._sim_env._observables.items():
-            if observable.modality.endswith("image") or name.endswith(("_image", "_depth", "_segmentation_element")):
-                observable.set_enabled(enabled)
-
-    def _observation(self, raw: dict) -> dict[str, np.ndarray]:
-        obs = {
-            "robot0_eef_pos": np.asarray(raw["robot0_eef_pos"], dtype=np.float64),
-            "robot0_eef_quat": np.asarray(raw["robot0_eef_quat"], dtype=np.float64),
-            "robot0_gripper_qpos": np.asarray(raw["robot0_gripper_qpos"], dtype=np.float64),
-            "robot0_joint_pos": np.asarray(raw["robot0_joint_pos"], dtype=np.float64),
-        }
-        for cam in self.cameras:
-            if self.rgb:
-                obs[f"{cam}_image"] = np.ascontiguousarray(raw[f"{cam}_image"], dtype=np.uint8)
-            if self.depth:
-                obs[f"{cam}_depth"] = self._scene.depth_to_metres(raw[f"{cam}_depth"][..., 0]).astype(np.float32)
-            if self.segmentation:
-                obs[f"{cam}_segmentation"] = np.asarray(raw[f"{cam}_segmentation_element"][..., 0], dtype=np.int32)
-        return obs
 
     def _info(self, success: bool) -> dict[str, Any]:
         return {
@@ -370,6 +464,105 @@ class SafeLiberoEnv(gym.Env):
         }
 
 
+def _ignore() -> None:
+    """The substep callback outside a control step."""
+
+
+def _clone_controller(controller):
+    """An independent copy of a robosuite controller (its arrays copied; the simulator shared)."""
+    clone = copy.copy(controller)
+    for name, value in vars(controller).items():
+        if isinstance(value, np.ndarray):
+            setattr(clone, name, value.copy())
+    return clone
+
+
+class _ObservationSampler:
+    """The observation of a step, sampled the way robosuite's observables would sample it.
+
+    Two :class:`SamplingClock` s stand for robosuite's observables: the robot state's (never disabled;
+    reset by robosuite's ``reset``, which also takes one forced sample) and the cameras' (disabled
+    until the wait steps end, as the env has always done, so their timer restarts there). After
+    the wait both take two forced samples. Each substep of a step ticks both; the robot state is
+    read, and the cameras rendered, at the substep where the clock samples. The sensors are
+    robosuite's: ``site_xpos`` of the end-effector site, the hand body's ``xquat`` as xyzw, the
+    gripper and arm joints' ``qpos``; images exactly as ``sim.render`` returns them (OpenGL, upside
+    down), segmentation = the rendered object id (``-1`` background).
+    """
+
+    def __init__(self, env: SafeLiberoEnv) -> None:
+        sim_env = env._sim_env
+        robot = sim_env.robots[0]
+        self._env = env
+        self._sim = sim_env.sim
+        data = self._sim.data._data
+        rate = int(env.benchmark["episode"]["control_freq_hz"])
+        self._state_clock = SamplingClock(sim_env.model_timestep, rate)
+        self._camera_clock = SamplingClock(sim_env.model_timestep, rate)
+        self._eef_pos = data.site_xpos[robot.eef_site_id]
+        self._eef_quat = data.xquat[self._sim.model.body_name2id(robot.robot_model.eef_name)]
+        self._qpos = data.qpos
+        self._gripper_qpos = list(robot._ref_gripper_joint_pos_indexes)
+        self._joint_pos = list(robot._ref_joint_pos_indexes)
+        self._state: dict[str, np.ndarray] = {}
+        self._images: dict[str, np.ndarray] = {}
+        self._render_this_step = False
+
+    def robosuite_reset(self) -> None:
+        """robosuite's ``reset`` restarted every observable and took one forced sample."""
+        self._state_clock.reset()
+        self._state_clock.tick(force=True)
+
+    def tick(self) -> None:
+        """After a physics substep: sample what the clocks say."""
+        if self._state_clock.tick():
+            self._sample_state()
+        if self._camera_clock.tick() and self._render_this_step:
+            self._render()
+
+    def begin_step(self, images: bool) -> None:
+        self._render_this_step = images and bool(self._env.cameras)
+
+    def after_wait(self) -> None:
+        """The end of reset: the camera timer restarts, and two forced samples of everything."""
+        self._camera_clock.reset()
+        for _ in range(2):
+            self._state_clock.tick(force=True)
+            self._camera_clock.tick(force=True)
+        self._sample_state()
+        self._render()
+
+    def observation(self) -> dict[str, np.ndarray]:
+        return {**self._state, **self._images}
+
+    def _sample_state(self) -> None:
+        qpos = self._qpos
+        self._state = {
+            "robot0_eef_pos": np.array(self._eef_pos),
+            "robot0_eef_quat": self._eef_quat[[1, 2, 3, 0]],
+            "robot0_gripper_qpos": qpos[self._gripper_qpos],
+            "robot0_joint_pos": qpos[self._joint_pos],
+        }
+
+    def _render(self) -> None:
+        env = self._env
+        if not env.cameras:
+            return
+        h, w = env.camera_shape
+        images: dict[str, np.ndarray] = {}
+        for cam in env.cameras:
+            if env.rgb or env.depth:
+                rgb, depth = self._sim.render(camera_name=cam, width=w, height=h, depth=True)
+                if env.rgb:
+                    images[f"{cam}_image"] = np.ascontiguousarray(rgb, dtype=np.uint8)
+                if env.depth:
+                    images[f"{cam}_depth"] = env._scene.depth_to_metres(depth).astype(np.float32)
+            if env.segmentation:
+                seg = self._sim.render(camera_name=cam, width=w, height=h, depth=False, segmentation=True)
+                images[f"{cam}_segmentation"] = np.ascontiguousarray(seg[:, :, 1], dtype=np.int32)
+        self._images = images
+
+
 class SafeLiberoScene:
     """:class:`aegis_gym.envs.scene.SceneInterface` on top of a built :class:`SafeLiberoEnv`."""
 
@@ -377,6 +570,7 @@ class SafeLiberoScene:
         self._env = env
         self.sim_env = env._sim_env
         self.sim = self.sim_env.sim
+        self._data = self.sim.data._data
         model = self.sim.model
         raw_model = model._model
         categories = set(env.benchmark["obstacle_categories"])
@@ -458,7 +652,7 @@ class SafeLiberoScene:
 
     def after_substep(self) -> None:
         """Record the contacts present after one physics substep of the current control step."""
-        data = self.sim.data._data
+        data = self._data
         if data.ncon:
             self.contact_log.record(self._substep, data.contact.geom)
         self._substep += 1
