@@ -58,6 +58,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from operator import is_, mul
+from typing import NamedTuple
 
 import numpy as np
 
@@ -102,6 +103,51 @@ QUAT_NORM_TOLERANCE = 1e-3
 _NO_ROTATION = (0.0, 0.0, 0.0)
 _GRIPPER_ONLY = (GRIPPER,)
 
+Vector3 = tuple[float, float, float]
+
+
+class _Body(NamedTuple):
+    """A protected body in plain floats (what the rows are built from)."""
+
+    name: str
+    rotation: tuple[float, ...]  # R row-major
+    inv_semi_axes: Vector3
+    center: Vector3
+    lever: Vector3
+    twist_columns: tuple[tuple[float, ...], ...] | None  # columns of T; None = identity
+    drift: tuple[float, ...] | None
+
+
+class _Row(NamedTuple):
+    """One (body, obstacle) row: coefficient·ξ + tangent_norm·σ + constant ≥ 0 (plus the known rotation term)."""
+
+    key: tuple[str, int]
+    h: float
+    coefficient: tuple[float, ...]  # g·T, the six entries of ξ
+    constant: float  # g·d + α(h − margin) + k‖t‖²
+    z: Vector3
+    tangent: Vector3  # t = (I − zzᵀ)μ
+    tangent_norm: float
+
+
+class _Outcome(NamedTuple):
+    """How the QP stage ended (the report's fields)."""
+
+    intervened: bool
+    feasible: bool
+    rows_used: int
+    fallback: str
+    rotation_scale: float
+    clipped: bool
+    solver: str
+
+
+_new = tuple.__new__
+"""Builds the named tuples above without their generated ``__new__`` (a third of the cost, on the hot path)."""
+
+_PASSED = _Outcome(False, True, 0, "none", 1.0, False, "none")
+_PROJECTED = _Outcome(True, True, 1, "none", 1.0, False, "closed_form")
+
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,7 +179,7 @@ class ProtectedEllipsoid:
     lever: np.ndarray
     twist_map: np.ndarray | None = None
     drift: np.ndarray | None = None
-    _body: tuple = field(init=False, repr=False)
+    _body: _Body = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -147,7 +193,7 @@ class ProtectedEllipsoid:
         object.__setattr__(self, "twist_map", twist_map)
         object.__setattr__(self, "drift", drift)
         ellipsoid = self.ellipsoid
-        object.__setattr__(self, "_body", (
+        object.__setattr__(self, "_body", _Body(
             self.name,
             tuple(ellipsoid.rotation.ravel().tolist()),
             tuple((1.0 / ellipsoid.semi_axes).tolist()),
@@ -369,7 +415,7 @@ class EllipsoidCBF:
         lever = (r00 * o0 + r01 * o1 + r02 * o2, r10 * o0 + r11 * o1 + r12 * o2, r20 * o0 + r21 * o1 + r22 * o2)
         px, py, pz = position
         center = (px + lever[0], py + lever[1], pz + lever[2])
-        body = (GRIPPER, rotation, self._inv_semi_axes, center, lever, None, None)
+        body = _new(_Body, (GRIPPER, rotation, self._inv_semi_axes, center, lever, None, None))
         return self._step(action, nominal, _GRIPPER_ONLY, [body], obstacles, start)
 
     def filter_protected(
@@ -413,7 +459,7 @@ class EllipsoidCBF:
             if not isinstance(body, ProtectedEllipsoid):
                 raise ValueError(f"protected[{index}] must be a ProtectedEllipsoid; got {type(body).__name__}")
             bodies.append(body._body)
-        names = tuple([body[0] for body in bodies])
+        names = tuple([body.name for body in bodies])
         if len(set(names)) != len(names):
             raise ValueError(f"protected names must be unique; got {list(names)}")
         if not obstacles:
@@ -425,7 +471,7 @@ class EllipsoidCBF:
         action: np.ndarray,
         nominal: list[float],
         names: tuple[str, ...],
-        bodies: list[tuple],
+        bodies: list[_Body],
         obstacles: Sequence[Ellipsoid],
         start: float,
     ) -> tuple[np.ndarray, FilterReport]:
@@ -444,26 +490,26 @@ class EllipsoidCBF:
         safe, sigmas, active, outcome = self._solve(nominal, rows)
         qp_us = _elapsed_us(qp_start)
         dt, k, states = self.dt, self.k, self._z
-        for (key, _, _, _, z, tangent, tangent_norm), sigma in zip(rows, sigmas):
+        for (key, _, _, _, z, tangent, tangent_norm), sigma in zip(rows, sigmas):  # _Row fields
             step = dt * (k + sigma / tangent_norm if tangent_norm > 0.0 else k)
             z0, z1, z2 = z[0] + step * tangent[0], z[1] + step * tangent[1], z[2] + step * tangent[2]
             norm = math.sqrt(z0 * z0 + z1 * z1 + z2 * z2)
             states[key] = (z0 / norm, z1 / norm, z2 / norm) if 0.0 < norm < math.inf else z  # NaN fails too
-        intervened = outcome[0]
-        binding = tuple([row[0] for row, bound_it in zip(rows, active) if bound_it])
-        h_values = [row[1] for row in rows]
+        binding = tuple([row.key for row, bound_it in zip(rows, active) if bound_it])
+        h_values = [row.h for row in rows]
         if len(bodies) == 1:
             h = np.array(h_values)
             pair_h = h.reshape(1, count)
         else:
             pair_h = np.array(h_values).reshape(len(bodies), count)
             h = np.array([min(h_values[j::count]) for j in range(count)])
-        report = FilterReport(h, min(h_values), intervened, outcome[1], _elapsed_us(start), math.dist(safe, nominal),
-                              pair_h, names, binding, *outcome[2:6], qp_us, outcome[6])
+        report = FilterReport(h, min(h_values), outcome.intervened, outcome.feasible, _elapsed_us(start),
+                              math.dist(safe, nominal), pair_h, names, binding, outcome.rows_used, outcome.fallback,
+                              outcome.rotation_scale, outcome.clipped, qp_us, outcome.solver)
         return np.array(safe), report
 
-    def _rows(self, bodies: list[tuple], constants: list[tuple]) -> list[tuple]:
-        """One row per pair: (key, h, coefficient of ξ (6), constant β, z, tangent, ‖tangent‖)."""
+    def _rows(self, bodies: list[_Body], constants: list[tuple]) -> list[_Row]:
+        """One :class:`_Row` per (body, obstacle) pair, bodies outer."""
         alpha, margin, k = self.alpha, self.margin, self.k
         rows = []
         for name, rotation, inv_semi_axes, center, lever, twist_columns, drift in bodies:
@@ -489,15 +535,15 @@ class EllipsoidCBF:
                 mu_z = mu[0] * z[0] + mu[1] * z[1] + mu[2] * z[2]
                 tangent = (mu[0] - mu_z * z[0], mu[1] - mu_z * z[1], mu[2] - mu_z * z[2])
                 tangent_sq = tangent[0] * tangent[0] + tangent[1] * tangent[1] + tangent[2] * tangent[2]
-                rows.append((key, h, coefficient, constant + k * tangent_sq, z, tangent, math.sqrt(tangent_sq)))
+                rows.append(_new(_Row, (key, h, coefficient, constant + k * tangent_sq, z, tangent,
+                                        math.sqrt(tangent_sq))))
         return rows
 
-    def _solve(self, nominal: list[float], rows: list[tuple]) -> tuple[list[float], list[float], tuple]:
+    def _solve(self, nominal: list[float], rows: list[_Row]) -> tuple[list[float], list[float], list[bool], _Outcome]:
         """The bounded QP, the keep-mode rotation reduction and the fallbacks.
 
         Returns:
-            ``(safe action (7), σ per row, active per row, (intervened, feasible, rows_used, fallback,
-            rotation_scale, clipped, solver))``.
+            ``(safe action (7), σ per row, whether each row binds, outcome)``.
         """
         bound, motion, count = self.action_bound, self._motion, len(rows)
         keep = self._keep
@@ -507,31 +553,31 @@ class EllipsoidCBF:
                 return fast
         if self._full:
             reference, rotation, scale = nominal[:6], _NO_ROTATION, 1.0
-            constants = [row[3] for row in rows]
-            qp_rows = [row[2] for row in rows]
+            constants = [row.constant for row in rows]
+            qp_rows = [row.coefficient for row in rows]
         else:
             reference = nominal[:3]
             rotation = [min(max(value, -bound), bound) for value in nominal[3:6]] if keep else _NO_ROTATION
             r0, r1, r2 = rotation
             scale = 1.0 if keep else 0.0
-            constants = [beta + c[3] * r0 + c[4] * r1 + c[5] * r2 for (_, _, c, beta, *_) in rows]
-            qp_rows = [row[2][:3] for row in rows]
+            constants = [row.constant + row.coefficient[3] * r0 + row.coefficient[4] * r1 + row.coefficient[5] * r2
+                         for row in rows]
+            qp_rows = [row.coefficient[:3] for row in rows]
         clipped = not max(map(abs, nominal[:6] if self._full or keep else reference)) <= bound
-        if not math.isfinite(sum(constants) + sum([sum(row[2]) + row[6] for row in rows])):
-            return [0.0] * 6 + [nominal[6]], [0.0] * count, [False] * count, (True, False, 0, "numerical", 0.0,
-                                                                              clipped, "none")
+        if not math.isfinite(sum(constants) + sum([sum(row.coefficient) + row.tangent_norm for row in rows])):
+            return self._stop(nominal, count, _Outcome(True, False, 0, "numerical", 0.0, clipped, "none"))
         weights, lower, upper = self._box
-        norms = [row[6] for row in rows]
+        norms = [row.tangent_norm for row in rows]
         bounds = [-beta for beta in constants]
         rate = self.max_virtual_rate
         x, sigmas, status, used, solver, active = solve_rows(weights, reference, lower, upper, qp_rows, norms, bounds,
                                                              rate)
         if status == "optimal":
-            return self._action(x, rotation, scale, nominal), sigmas, active, (solver != "none", True, used, "none",
-                                                                                scale, clipped, solver)
+            return (self._action(x, rotation, scale, nominal), sigmas, active,
+                    _Outcome(solver != "none", True, used, "none", scale, clipped, solver))
         reduce = keep and any(rotation)
         if reduce:  # the rotation becomes s·r, s ∈ [0, 1], priced like the rotation it removes
-            turns = [c[3] * r0 + c[4] * r1 + c[5] * r2 for (_, _, c, *_) in rows]
+            turns = [row.coefficient[3] * r0 + row.coefficient[4] * r1 + row.coefficient[5] * r2 for row in rows]
             weights = [*weights, self._weight * (r0 * r0 + r1 * r1 + r2 * r2)]
             reference, lower, upper = [*reference, 1.0], [*lower, 0.0], [*upper, 1.0]
             qp_rows = [(*row, turn) for row, turn in zip(qp_rows, turns)]
@@ -539,8 +585,8 @@ class EllipsoidCBF:
             x, sigmas, status, used, solver, active = solve_rows(weights, reference, lower, upper, qp_rows, norms,
                                                                  bounds, rate)
             if status == "optimal":
-                return self._action(x, rotation, x[motion], nominal), sigmas, active, (True, True, used, "none",
-                                                                                        x[motion], clipped, solver)
+                return (self._action(x, rotation, x[motion], nominal), sigmas, active,
+                        _Outcome(True, True, used, "none", x[motion], clipped, solver))
         reason = "infeasible" if status == "infeasible" else "solver"
         # Fallback: one common slack s ≥ 0 in every row, priced ρ·s + s² (reference −ρ/2, weight 1).
         weights, reference = [*weights, 1.0], [*reference, -0.5 * FALLBACK_PENALTY]
@@ -549,19 +595,23 @@ class EllipsoidCBF:
         x, sigmas, status, used, solver, active = solve_rows(weights, reference, lower, upper, qp_rows, norms, bounds,
                                                              rate)
         if status != "optimal":
-            return [0.0] * 6 + [nominal[6]], [0.0] * count, [False] * count, (True, False, used, "solver", 0.0,
-                                                                              clipped, solver)
+            return self._stop(nominal, count, _Outcome(True, False, used, "solver", 0.0, clipped, solver))
         scale = x[motion] if reduce else scale
-        return self._action(x, rotation, scale, nominal), sigmas, active, (True, False, used, reason, scale, clipped,
-                                                                            solver)
+        return (self._action(x, rotation, scale, nominal), sigmas, active,
+                _Outcome(True, False, used, reason, scale, clipped, solver))
 
-    def _project(self, nominal: list[float], row: tuple) -> tuple | None:
+    @staticmethod
+    def _stop(nominal: list[float], count: int, outcome: _Outcome) -> tuple[list[float], list[float], list, _Outcome]:
+        """No usable answer: zero translation and rotation, the gripper kept, every z keeps climbing."""
+        return [0.0] * 6 + [nominal[6]], [0.0] * count, [False] * count, outcome
+
+    def _project(self, nominal: list[float], row: _Row) -> tuple | None:
         """One row, nominal motion inside the box (full or keep mode): pass-through, or the weighted
         projection onto the half-space when it stays in the box; ``None`` otherwise (then the general path)."""
-        _, _, coefficient, constant, _, _, norm = row
+        coefficient, constant, norm = row.coefficient, row.constant, row.tangent_norm
         residual = sum(map(mul, coefficient, nominal)) + constant  # map stops at the 6 motion entries
         if residual >= 0.0:
-            return nominal[:], [0.0], [False], (False, True, 0, "none", 1.0, False, "none")
+            return nominal[:], [0.0], [False], _PASSED
         inverse_weight = self._inverse_weight
         moved = coefficient[:self._motion]
         lam = -residual / (inverse_weight * sum(map(mul, moved, moved)) + norm * norm)
@@ -569,7 +619,7 @@ class EllipsoidCBF:
         x = [value + step * a for value, a in zip(nominal, moved)]
         if not (max(map(abs, x)) <= self.action_bound and lam * norm <= self.max_virtual_rate):
             return None
-        return x + nominal[len(x):], [lam * norm], [True], (True, True, 1, "none", 1.0, False, "closed_form")
+        return x + nominal[len(x):], [lam * norm], [True], _PROJECTED
 
     def _action(self, x: list[float], rotation: list[float], scale: float, nominal: list[float]) -> list[float]:
         """The 7-D action from the QP's motion entries (translational: plus the applied rotation s·r)."""
