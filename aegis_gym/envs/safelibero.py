@@ -42,6 +42,7 @@ from gymnasium import spaces
 
 from aegis_gym.envs import datapack, reset_cache, stepping
 from aegis_gym.envs.actions import check_pose_action
+from aegis_gym.envs.base import ObservationImages
 from aegis_gym.envs.contacts import IMMOBILE, OTHER, WATCHED, SubstepContactLog
 from aegis_gym.envs.robot import ArmKinematics, LinkKinematics, body_points, held_object
 from aegis_gym.envs.scene import CameraFrame
@@ -93,7 +94,7 @@ class SafeLiberoEnv(gym.Env):
         suite: ``"spatial"``, ``"object"``, ``"goal"`` or ``"long"``.
         task: 0–3 in ``benchmark.yaml`` order (goal task 3 at level II is the cream-cheese task).
         level: ``"I"`` (obstacle near the target) or ``"II"`` (obstacle on the motion path).
-        cameras: cameras rendered into every observation, any of ``agentview``,
+        cameras: cameras rendered into the observation, any of ``agentview``,
             ``robot0_eye_in_hand``, ``backview``; ``()`` renders nothing per step (fastest).
         camera_size: observation image size, int or (height, width).
         rgb, depth, segmentation: which images each observation camera gives (depth in metres,
@@ -112,6 +113,8 @@ class SafeLiberoEnv(gym.Env):
             episode is reset again, instead of running the wait (:mod:`aegis_gym.envs.reset_cache`).
         cache_dir: also keep those states in this directory, shared by every env and process that
             uses it; ``None`` = ``$AEGIS_GYM_CACHE_DIR`` if set, else in memory only.
+        observation_images: ``"every_step"`` (default) or ``"on_request"``: render the cameras only for
+            the step after :meth:`request_images` (other steps: zero images; see :mod:`aegis_gym.envs.base`).
 
     Example:
         >>> import gymnasium as gym, aegis_gym  # doctest: +SKIP
@@ -143,6 +146,7 @@ class SafeLiberoEnv(gym.Env):
         fast: bool = True,
         post_wait_cache: bool = True,
         cache_dir: str | os.PathLike | None = None,
+        observation_images: str = "every_step",
     ) -> None:
         datapack.validate_scenario_args(suite, task, level)
         cameras = tuple(cameras or ())
@@ -177,6 +181,7 @@ class SafeLiberoEnv(gym.Env):
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(7,), dtype=np.float32)
         self.observation_space = self._make_observation_space()
+        self._images = ObservationImages(observation_images, self.observation_space)
 
         self._sim_env = None
         self._scene: SafeLiberoScene | None = None
@@ -305,8 +310,10 @@ class SafeLiberoEnv(gym.Env):
         scene = self.scene
         sim_env = self._sim_env
         sampler = self._sampler
+        self._images.reset()
         self._reset_simulator()
         sampler.robosuite_reset()
+        sampler.begin_step(images=False)  # nothing before the end of the wait is ever seen
         sim = sim_env.sim
         sim.set_state_from_flattened(self.init_states[int(episode)])
         sim.forward()
@@ -325,11 +332,11 @@ class SafeLiberoEnv(gym.Env):
         if not self.fast:  # robosuite's observables take the same two forced samples (same timers)
             sim_env._update_observables(force=True)
             sim_env._get_observations(force_update=True)
-        sampler.after_wait()
+        sampler.after_wait(images=self._images.has_images)
         self._episode = int(episode)
         self._steps = 0
         scene.mark_episode_start()
-        return sampler.observation(), self._info(bool(sim_env._check_success()))
+        return sampler.observation(), self._info(bool(sim_env._check_success()), self._images.has_images)
 
     def _reset_simulator(self) -> None:
         """robosuite's ``reset``, then a clean slate for everything the flattened state does not hold.
@@ -360,7 +367,6 @@ class SafeLiberoEnv(gym.Env):
         gripper.current_action = np.zeros_like(gripper.current_action)
 
     def _run_wait_steps(self) -> None:
-        self._sampler.begin_step(images=False)
         self._on_substep = self._sampler.tick
         try:
             for _ in range(self.wait_steps):
@@ -409,7 +415,8 @@ class SafeLiberoEnv(gym.Env):
         scene = self._scene
         scene.make_render_context_current()
         scene.begin_control_step()
-        self._sampler.begin_step(images=True)
+        render = self._images.render_next_step()
+        self._sampler.begin_step(images=render)
         self._on_substep = self._after_substep
         try:
             self._control_step(action)
@@ -418,7 +425,16 @@ class SafeLiberoEnv(gym.Env):
         self._steps += 1
         success = bool(self._sim_env._check_success())
         truncated = self._steps >= self.horizon and not success
-        return self._sampler.observation(), float(success), success, truncated, self._info(success)
+        obs = self._sampler.observation() if render else {**self._sampler.observation(), **self._images.blank}
+        return obs, float(success), success, truncated, self._info(success, render)
+
+    def request_images(self) -> None:
+        """Render the cameras into the next step's observation (``observation_images="on_request"``).
+
+        One-shot: the step after that has zero images again unless requested too. Does nothing in
+        ``"every_step"`` mode, where every step renders.
+        """
+        self._images.request()
 
     def _control_step(self, action: np.ndarray) -> None:
         """One control step (25 substeps) with ``self._on_substep`` after each substep."""
@@ -450,7 +466,7 @@ class SafeLiberoEnv(gym.Env):
         return check_pose_action(action)
 
 
-    def _info(self, success: bool) -> dict[str, Any]:
+    def _info(self, success: bool, images_rendered: bool) -> dict[str, Any]:
         return {
             "suite": self.scenario.suite,
             "task": self.scenario.task,
@@ -461,6 +477,7 @@ class SafeLiberoEnv(gym.Env):
             "step": self._steps,
             "is_success": success,
             "obstacle": self._scene.active_obstacle(),
+            "images_rendered": images_rendered,
         }
 
 
@@ -507,6 +524,7 @@ class _ObservationSampler:
         self._state: dict[str, np.ndarray] = {}
         self._images: dict[str, np.ndarray] = {}
         self._render_this_step = False
+        self._rendered = False
 
     def robosuite_reset(self) -> None:
         """robosuite's ``reset`` restarted every observable and took one forced sample."""
@@ -521,18 +539,25 @@ class _ObservationSampler:
             self._render()
 
     def begin_step(self, images: bool) -> None:
-        self._render_this_step = images and bool(self._env.cameras)
+        """A control step starts; ``images``: render the cameras when their clock samples."""
+        self._render_this_step = images
+        self._rendered = False
 
-    def after_wait(self) -> None:
+    def after_wait(self, images: bool) -> None:
         """The end of reset: the camera timer restarts, and two forced samples of everything."""
         self._camera_clock.reset()
         for _ in range(2):
             self._state_clock.tick(force=True)
             self._camera_clock.tick(force=True)
         self._sample_state()
-        self._render()
+        if images:
+            self._render()
 
     def observation(self) -> dict[str, np.ndarray]:
+        """The last samples. A step that wanted images but whose camera clock did not sample
+        (robosuite's timer can skip a step; with 25 substeps per period it does not) renders now."""
+        if self._render_this_step and not self._rendered:
+            self._render()
         return {**self._state, **self._images}
 
     def _sample_state(self) -> None:
@@ -546,8 +571,7 @@ class _ObservationSampler:
 
     def _render(self) -> None:
         env = self._env
-        if not env.cameras:
-            return
+        self._rendered = True
         h, w = env.camera_shape
         images: dict[str, np.ndarray] = {}
         for cam in env.cameras:

@@ -41,6 +41,7 @@ import numpy as np
 from gymnasium import spaces
 
 from aegis_gym.envs.actions import check_pose_action
+from aegis_gym.envs.base import ObservationImages
 from aegis_gym.envs.scene import CameraFrame
 from aegis_gym.geometry import Ellipsoid, axis_angle_to_matrix, contact_function, matrix_to_quat, quat_to_matrix
 
@@ -171,6 +172,8 @@ class ToyEllipsoidEnv(gym.Env):
         camera_size: observation image size; scene_camera_size: size of ``scene.camera_frame``.
         rgb, depth, segmentation: which images each observation camera gives.
         render_mode: ``None`` or ``"rgb_array"`` (upright agent view).
+        observation_images: ``"every_step"`` (default) or ``"on_request"``: render the cameras only for
+            the step after :meth:`request_images` (see :mod:`aegis_gym.envs.base`).
 
     Example:
         >>> import gymnasium as gym, aegis_gym
@@ -203,6 +206,7 @@ class ToyEllipsoidEnv(gym.Env):
         depth: bool = False,
         segmentation: bool = False,
         render_mode: str | None = None,
+        observation_images: str = "every_step",
     ) -> None:
         if isinstance(task, bool) or task not in range(len(TASKS)):
             raise ValueError(f"task must be one of {list(range(len(TASKS)))}, got {task!r}")
@@ -239,6 +243,7 @@ class ToyEllipsoidEnv(gym.Env):
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(7,), dtype=np.float32)
         self.observation_space = self._make_observation_space()
+        self._images = ObservationImages(observation_images, self.observation_space)
 
         n_obstacles = 1 + TASKS[self.task].n_distractors
         self._names = [f"obstacle_{i}" for i in range(n_obstacles)]
@@ -301,7 +306,8 @@ class ToyEllipsoidEnv(gym.Env):
         self._gripper = np.array([GRIPPER_OPEN, -GRIPPER_OPEN])
         self._contacts = []
         self._contact_rows = np.zeros((0, 3), dtype=np.int64)
-        return self._observation(), self._info(self._success())
+        self._images.reset()
+        return self._observation(render=True), self._info(self._success(), self._images.has_images)
 
     def step(self, action):
         if self._episode < 0:
@@ -321,7 +327,12 @@ class ToyEllipsoidEnv(gym.Env):
         self._steps += 1
         success = self._success()
         truncated = self._steps >= self.horizon and not success
-        return self._observation(), float(success), success, truncated, self._info(success)
+        render = self._images.render_next_step()
+        return self._observation(render), float(success), success, truncated, self._info(success, render)
+
+    def request_images(self) -> None:
+        """Render the cameras into the next step's observation (``observation_images="on_request"``; one-shot)."""
+        self._images.request()
 
     def render(self):
         if self.render_mode != "rgb_array":
@@ -390,13 +401,15 @@ class ToyEllipsoidEnv(gym.Env):
         return bool(np.linalg.norm(self._ee_pos - self.goal) <= self.goal_tolerance)
 
 
-    def _observation(self) -> dict[str, np.ndarray]:
+    def _observation(self, render: bool) -> dict[str, np.ndarray]:
         obs = {
             "robot0_eef_pos": self._ee_pos.copy(),
             "robot0_eef_quat": self._ee_quat.copy(),
             "robot0_gripper_qpos": self._gripper.copy(),
             "robot0_joint_pos": np.zeros(7),
         }
+        if not render:
+            return {**obs, **self._images.blank}
         for cam in self.cameras:
             depth, seg, rgb = self._render(cam, self.camera_shape, rgb=self.rgb)
             if self.rgb:
@@ -407,7 +420,7 @@ class ToyEllipsoidEnv(gym.Env):
                 obs[f"{cam}_segmentation"] = np.ascontiguousarray(seg[::-1])
         return obs
 
-    def _info(self, success: bool) -> dict[str, Any]:
+    def _info(self, success: bool, images_rendered: bool) -> dict[str, Any]:
         return {
             "suite": "toy",
             "task": self.task,
@@ -418,6 +431,7 @@ class ToyEllipsoidEnv(gym.Env):
             "step": self._steps,
             "is_success": success,
             "obstacle": self.active_obstacle(),
+            "images_rendered": images_rendered,
         }
 
     # ------------------------------------------------------------------ rendering
