@@ -355,6 +355,9 @@ class ImageRequestCountingToy(ToyEllipsoidEnv):
 
 class FiveStepChunks(ChunkedPolicy):
     def predict_chunk(self, obs, info):
+        image = obs.get("agentview_image")
+        if image is not None and not image.any():
+            raise RuntimeError("the policy was given an unrendered image")
         chunk = np.zeros((10, 7))
         chunk[:, 6] = -1.0
         return chunk
@@ -390,7 +393,21 @@ def test_a_pi05_server_whose_chunks_overshoot_gives_ok_safelibero_episodes_with_
     (record,) = read_jsonl(tmp_path / "episodes.jsonl")
     assert (record["status"], record["error"], record["steps"]) == ("ok", "", 10)
     executed = np.concatenate([chunk(query)[:5] for query in (1, 2)])
-    assert requests == 2
+    assert requests == 2 and record["rendered_steps"] == 2  # on request: the observations after steps 5 and 10
+    assert all(image.any() for request in server.requests for image in (request["observation/image"],
+                                                                           request["observation/wrist_image"]))
     assert record["action_clipped_steps"] == int(np.sum(np.abs(executed).max(axis=1) > 1.0)) == 8
     assert record["action_max_overshoot"] == pytest.approx(np.abs(executed).max() - 1.0) == 3.0
     assert summary["totals"]["errors"] == 0
+
+
+CHUNKS = ["policy=zero", "policy._target_=test_pipeline.FiveStepChunks", "+policy.replan_steps=5", "policy.name=chunks",
+          "env.kwargs.cameras=[agentview]", "env.episodes=[0]"]
+
+
+@pytest.mark.parametrize(("mode", "rendered"), [("on_request", 4), ("every_step", 20)])
+def test_the_env_renders_only_the_steps_a_chunked_policy_reads(tmp_path, mode, rendered):
+    run(toy_config(tmp_path, *CHUNKS, f"env.kwargs.observation_images={mode}"))
+    (record,) = read_jsonl(tmp_path / "episodes.jsonl")
+    assert (record["status"], record["error"], record["steps"]) == ("ok", "", 20)
+    assert record["rendered_steps"] == rendered  # on request: the steps after 4, 9, 14 and 19 (every query's input)

@@ -13,6 +13,7 @@ horizon: null                 # policy steps; null = the suite's (300, long 550)
 data_root: null               # the SafeLIBERO data pack; null = $AEGIS_SAFELIBERO_ROOT or `aegis-gym download`'s folder
 kwargs:                       # the rest of SafeLiberoEnv's arguments
   cameras: ${policy.cameras}   # render only what the policy reads (perception renders on demand)
+  observation_images: on_request   # render them only for the steps the policy reads (Policy.needs_images)
   camera_size: ${oc.select:policy.camera_size,128}   # the policy's (VLAs: 256), else 128
   rgb: true
   depth: false

@@ -11,6 +11,7 @@ episodes: [0, 1, 2]
 horizon: null                 # null = the toy default (200)
 kwargs:                       # the rest of ToyEllipsoidEnv's arguments
   cameras: []                 # agentview | backview (observation images; perception renders on demand)
+  observation_images: on_request   # render them only for the steps the policy reads (Policy.needs_images)
   camera_size: 64
   rgb: true
   depth: false
