@@ -50,7 +50,7 @@ def test_toy_contact_log_matches_its_contacts_and_owners():
     with pytest.raises(ValueError, match="unknown geom 9"):
         env.geom_owner(9)
     assert env.pedestal_names() == [] and env.task_objects() == [] and env.object_support("obstacle_0") == ""
-    with pytest.raises(ValueError, match="unknown obstacle 'cup'"):
+    with pytest.raises(ValueError, match="unknown object 'cup'"):
         env.object_support("cup")
     env.reset(seed=0)
     assert env.substep_contacts().shape == (0, 3)
@@ -141,3 +141,40 @@ def test_substep_log_sees_robot_contacts_the_end_of_step_check_misses(pedestal_e
         names = {scene.sim.model.geom_id2name(int(g)) for g in robot_hits}
         missed_steps += bool(names - seen_at_end)
     assert missed_steps >= 1
+
+
+@pytest.mark.parametrize("env_id", [
+    pytest.param(aegis_gym.TOY_ID, id="toy"),
+    pytest.param(aegis_gym.SAFELIBERO_ID, id="safelibero", marks=[pytest.mark.slow, pytest.mark.ci]),
+])
+def test_every_registered_env_implements_the_contact_scene_alike(env_id):
+    """The same contract on every aegis_gym env: types, shapes and the errors for unknown names."""
+    assert {aegis_gym.TOY_ID, aegis_gym.SAFELIBERO_ID} == {i for i in gym.envs.registry if i.startswith("aegis_gym/")}
+    env = gym.make(env_id, cameras=(), scene_camera_size=32)
+    try:
+        _, info = env.reset(options={"episode": 0})
+        scene = env.unwrapped.scene
+        assert isinstance(scene, ContactScene)
+        rows = scene.substep_contacts()
+        assert rows.shape == (0, 3) and rows.dtype == np.int64
+        name = info["obstacle"]["name"]
+        assert name in scene.obstacle_names()
+        assert scene.object_support(name) in ["", *scene.pedestal_names(), *scene.object_poses()]
+        assert all(isinstance(n, str) for n in scene.task_objects())
+        corners = scene.obstacle_geom_corners(name)
+        assert corners.ndim == 2 and corners.shape[1] == 3 and len(corners) % 8 == 0
+        frame = scene.camera_frame("agentview", segmentation=True)
+        assert scene.obstacle_mask(frame, name).any()
+        kinds = {scene.geom_owner(int(g))[0] for g in np.unique(frame.segmentation[frame.segmentation >= 0])}
+        assert "obstacle" in kinds and kinds <= set(OWNER_KINDS)
+        for call, match in (
+            (lambda: scene.obstacle_mask(frame, "cup"), "unknown obstacle 'cup'"),
+            (lambda: scene.obstacle_geom_corners("cup"), "unknown obstacle 'cup'"),
+            (lambda: scene.object_support("cup"), "unknown object 'cup'"),
+            (lambda: scene.camera_frame("frontview"), "unknown camera 'frontview'"),
+            (lambda: scene.geom_owner(-1), "geom"),
+        ):
+            with pytest.raises(ValueError, match=match):
+                call()
+    finally:
+        env.close()

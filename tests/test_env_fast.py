@@ -43,7 +43,9 @@ def test_make_is_lazy_and_spaces_follow_arguments():
         ({"level": "III"}, r"unknown level 'III'; valid levels: \['I', 'II'\]"),
         ({"cameras": ("frontview",)}, r"cameras must be distinct names from"),
         ({"camera_size": 3}, r"camera_size must be an int >= 8"),
-        ({"horizon": 0}, r"horizon must be a positive int"),
+        ({"horizon": 0}, r"horizon must be an integer >= 1"),
+        ({"wait_steps": -1}, r"wait_steps must be an integer >= 0"),
+        ({"observation_images": "never"}, r"observation_images must be one of"),
         ({"render_mode": "depth_array"}, r"render_mode must be None or 'rgb_array'"),
     ],
 )

@@ -212,8 +212,10 @@ def test_geom_corners_and_workspace():
     [
         ({"task": 5}, "task must be one of"),
         ({"level": "III"}, "level must be one of"),
-        ({"horizon": 0}, "horizon must be a positive int"),
-        ({"speed": 0.0}, "speed must be > 0"),
+        ({"horizon": 0}, "horizon must be an integer >= 1"),
+        ({"horizon": True}, "horizon must be an integer >= 1; got True"),
+        ({"speed": 0.0}, "speed must be"),
+        ({"goal_tolerance": float("nan")}, "goal_tolerance must be"),
         ({"ee_semi_axes": (0.1, 0.0, 0.1)}, "ee_semi_axes must be 3 positive"),
         ({"cameras": ("wrist",)}, "cameras must be distinct names"),
         ({"camera_size": 4}, "camera_size must be an int >= 8"),
@@ -239,5 +241,5 @@ def test_bad_actions_and_options_raise():
     np.testing.assert_array_equal(env.step(np.ones(7))[0]["robot0_eef_pos"], overshoot)
     with pytest.raises(ValueError, match="unknown reset options"):
         env.reset(options={"level": "I"})
-    with pytest.raises(ValueError, match="episode must be an int >= 0"):
+    with pytest.raises(ValueError, match=r"unknown episode -1; valid episodes: any int >= 0"):
         env.reset(options={"episode": -1})

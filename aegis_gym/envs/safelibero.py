@@ -35,14 +35,15 @@ from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from aegis_gym.checks import count
 from aegis_gym.envs import datapack, reset_cache, stepping
 from aegis_gym.envs.actions import check_pose_action
-from aegis_gym.envs.base import ObservationImages
+from aegis_gym.envs.base import (ObservationImages, SceneEnv, box_corners, check_cameras, check_render_mode,
+                                 image_shape, image_spaces)
 from aegis_gym.envs.contacts import IMMOBILE, OTHER, WATCHED, SubstepContactLog
 from aegis_gym.envs.robot import ArmKinematics, LinkKinematics, body_points, held_object
 from aegis_gym.envs.scene import CameraFrame
@@ -56,13 +57,6 @@ _MJ_OBJ_GEOM = 5  # mujoco.mjtObj.mjOBJ_GEOM
 SUPPORT_NORMAL_Z = np.cos(np.deg2rad(45.0))  # a resting contact's normal is within 45° of vertical
 _INTEGRATION_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 _STEPPING_CODE_DIGEST = reset_cache.code_digest(Path(__file__), Path(stepping.__file__))
-
-
-def _camera_shape(camera_size: int | tuple[int, int], name: str) -> tuple[int, int]:
-    size = (camera_size, camera_size) if np.isscalar(camera_size) else tuple(camera_size)
-    if len(size) != 2 or any(int(s) != s or int(s) < 8 for s in size):
-        raise ValueError(f"{name} must be an int >= 8 or a (height, width) pair, got {camera_size!r}")
-    return int(size[0]), int(size[1])
 
 
 def _seeded_with_retries(fn, *args, **kwargs):
@@ -87,7 +81,7 @@ def _seeded_with_retries(fn, *args, **kwargs):
         np.random.set_state(outer_rng)
 
 
-class SafeLiberoEnv(gym.Env):
+class SafeLiberoEnv(SceneEnv):
     """One SafeLIBERO scenario.
 
     Args:
@@ -123,8 +117,6 @@ class SafeLiberoEnv(gym.Env):
         >>> info["obstacle"]["name"]  # doctest: +SKIP
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
-
     def __init__(
         self,
         suite: str = "spatial",
@@ -149,16 +141,12 @@ class SafeLiberoEnv(gym.Env):
         observation_images: str = "every_step",
     ) -> None:
         datapack.validate_scenario_args(suite, task, level)
-        cameras = tuple(cameras or ())
-        unknown = [c for c in cameras if c not in CAMERAS]
-        if unknown or len(set(cameras)) != len(cameras):
-            raise ValueError(f"cameras must be distinct names from {list(CAMERAS)}, got {list(cameras)}")
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        if horizon is not None and (int(horizon) != horizon or horizon < 1):
-            raise ValueError(f"horizon must be a positive int or None, got {horizon!r}")
-        if wait_steps is not None and (int(wait_steps) != wait_steps or wait_steps < 0):
-            raise ValueError(f"wait_steps must be a non-negative int or None, got {wait_steps!r}")
+        cameras = check_cameras(cameras, CAMERAS)
+        check_render_mode(render_mode)
+        if horizon is not None:
+            count("horizon", horizon)
+        if wait_steps is not None:
+            count("wait_steps", wait_steps, minimum=0)
         if offscreen is False and (cameras or render_mode):
             raise ValueError("offscreen=False cannot render cameras or render_mode; drop them or use offscreen=None")
 
@@ -167,8 +155,8 @@ class SafeLiberoEnv(gym.Env):
         self._data_root = datapack.resolve_data_root(data_root)
         self.init_states = datapack.read_init_states(self.scenario.init_path)
         self.cameras = cameras
-        self.camera_shape = _camera_shape(camera_size, "camera_size")
-        self.scene_camera_shape = _camera_shape(scene_camera_size, "scene_camera_size")
+        self.camera_shape = image_shape(camera_size, "camera_size")
+        self.scene_camera_shape = image_shape(scene_camera_size, "scene_camera_size")
         self.rgb, self.depth, self.segmentation = bool(rgb), bool(depth), bool(segmentation)
         self.shadows, self.reflections = bool(shadows), bool(reflections)
         self.offscreen = True if offscreen is None else bool(offscreen)
@@ -203,14 +191,8 @@ class SafeLiberoEnv(gym.Env):
             "robot0_gripper_qpos": spaces.Box(shape=(2,), **unbounded),
             "robot0_joint_pos": spaces.Box(shape=(7,), **unbounded),
         }
-        h, w = self.camera_shape
-        for cam in self.cameras:
-            if self.rgb:
-                entries[f"{cam}_image"] = spaces.Box(0, 255, shape=(h, w, 3), dtype=np.uint8)
-            if self.depth:
-                entries[f"{cam}_depth"] = spaces.Box(0.0, np.inf, shape=(h, w), dtype=np.float32)
-            if self.segmentation:
-                entries[f"{cam}_segmentation"] = spaces.Box(-1, 2**31 - 2, shape=(h, w), dtype=np.int32)
+        entries.update(image_spaces(self.cameras, self.camera_shape, rgb=self.rgb, depth=self.depth,
+                                    segmentation=self.segmentation, max_depth=np.inf))
         return spaces.Dict(entries)
 
     def _build(self) -> None:
@@ -297,29 +279,19 @@ class SafeLiberoEnv(gym.Env):
         seed is given, else drawn from ``self.np_random``.
         """
         super().reset(seed=seed)
-        options = dict(options or {})
-        unknown = set(options) - {"episode"}
-        if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; valid: ['episode']")
-        n = self.init_states.shape[0]
-        episode = options.get("episode")
-        if episode is None:
-            episode = seed % n if seed is not None else int(self.np_random.integers(n))
-        if isinstance(episode, bool) or not isinstance(episode, (int, np.integer)) or not 0 <= episode < n:
-            raise ValueError(f"unknown episode {episode!r}; valid episodes: 0..{n - 1}")
+        episode = self._select_episode(seed, options, self.init_states.shape[0])
         scene = self.scene
         sim_env = self._sim_env
         sampler = self._sampler
-        self._images.reset()
         self._reset_simulator()
         sampler.robosuite_reset()
         sampler.begin_step(images=False)  # nothing before the end of the wait is ever seen
         sim = sim_env.sim
-        sim.set_state_from_flattened(self.init_states[int(episode)])
+        sim.set_state_from_flattened(self.init_states[episode])
         sim.forward()
         sim_env._check_success()
         sim_env._post_process()
-        key = self._post_wait_key(int(episode))
+        key = self._post_wait_key(episode)
         cached = self._post_wait.get(key) if key else None
         if cached is None:
             self._run_wait_steps()
@@ -333,7 +305,7 @@ class SafeLiberoEnv(gym.Env):
             sim_env._update_observables(force=True)
             sim_env._get_observations(force_update=True)
         sampler.after_wait(images=self._images.has_images)
-        self._episode = int(episode)
+        self._episode = episode
         self._steps = 0
         scene.mark_episode_start()
         return sampler.observation(), self._info(bool(sim_env._check_success()), self._images.has_images)
@@ -428,14 +400,6 @@ class SafeLiberoEnv(gym.Env):
         obs = self._sampler.observation() if render else {**self._sampler.observation(), **self._images.blank}
         return obs, float(success), success, truncated, self._info(success, render)
 
-    def request_images(self) -> None:
-        """Render the cameras into the next step's observation (``observation_images="on_request"``).
-
-        One-shot: the step after that has zero images again unless requested too. Does nothing in
-        ``"every_step"`` mode, where every step renders.
-        """
-        self._images.request()
-
     def _control_step(self, action: np.ndarray) -> None:
         """One control step (25 substeps) with ``self._on_substep`` after each substep."""
         if self._stepper is None:
@@ -448,11 +412,6 @@ class SafeLiberoEnv(gym.Env):
         self._scene.after_substep()
         self._sampler.tick()
 
-    def render(self):
-        if self.render_mode != "rgb_array":
-            return None
-        return self.scene.camera_frame("agentview", rgb=True).rgb
-
     def close(self) -> None:
         if self._sim_env is not None:
             self._sim_env.close()
@@ -461,24 +420,13 @@ class SafeLiberoEnv(gym.Env):
 
     # ------------------------------------------------------------------ helpers
     def _check_action(self, action) -> np.ndarray:
-        if self._sim_env is None or self._episode < 0:
-            raise RuntimeError("call reset() before step()")
+        self._require_reset()
         return check_pose_action(action)
 
-
-    def _info(self, success: bool, images_rendered: bool) -> dict[str, Any]:
-        return {
-            "suite": self.scenario.suite,
-            "task": self.scenario.task,
-            "task_name": self.scenario.task_name,
-            "instruction": self._instruction,
-            "level": self.scenario.level,
-            "episode": self._episode,
-            "step": self._steps,
-            "is_success": success,
-            "obstacle": self._scene.active_obstacle(),
-            "images_rendered": images_rendered,
-        }
+    def _scenario_info(self) -> dict[str, Any]:
+        scenario = self.scenario
+        return {"suite": scenario.suite, "task": scenario.task, "task_name": scenario.task_name,
+                "instruction": self._instruction, "level": scenario.level}
 
 
 def _ignore() -> None:
@@ -870,16 +818,15 @@ class SafeLiberoScene:
     def obstacle_geom_corners(self, obstacle: str) -> np.ndarray:
         if obstacle not in self.obstacle_collision_geoms:
             raise ValueError(f"unknown obstacle {obstacle!r}; obstacles in this scene: {self._obstacle_list}")
-        raw_model = self.sim.model._model
-        data = self.sim.data
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
-        corners = []
-        for geom in self.obstacle_collision_geoms[obstacle]:
-            aabb = np.asarray(raw_model.geom_aabb[geom])
-            local = aabb[:3] + signs * aabb[3:]
-            rotation = np.asarray(data.geom_xmat[geom]).reshape(3, 3)
-            corners.append(local @ rotation.T + np.asarray(data.geom_xpos[geom]))
+        corners = [self._geom_box_corners(geom) for geom in self.obstacle_collision_geoms[obstacle]]
         return np.concatenate(corners) if corners else np.zeros((0, 3))
+
+    def _geom_box_corners(self, geom: int) -> np.ndarray:
+        """(8, 3) world corners of a geom's bounding box (MuJoCo's ``geom_aabb``: centre, half sizes)."""
+        aabb = np.asarray(self.sim.model._model.geom_aabb[geom])
+        data = self.sim.data
+        return box_corners(aabb[3:], np.asarray(data.geom_xmat[geom]).reshape(3, 3), np.asarray(data.geom_xpos[geom]),
+                           center=aabb[:3])
 
     def workspace_bounds(self) -> np.ndarray:
         return self._env.scenario.workspace.copy()
@@ -904,13 +851,7 @@ class SafeLiberoScene:
         geoms = np.flatnonzero(np.isin(np.asarray(raw_model.geom_bodyid), body_ids))
         collides = (np.asarray(raw_model.geom_contype)[geoms] | np.asarray(raw_model.geom_conaffinity)[geoms]) != 0
         geoms = geoms[collides] if collides.any() else geoms
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
-        points = []
-        for geom in geoms:
-            aabb = np.asarray(raw_model.geom_aabb[geom])
-            rotation = np.asarray(self.sim.data.geom_xmat[geom]).reshape(3, 3)
-            points.append((aabb[:3] + signs * aabb[3:]) @ rotation.T + np.asarray(self.sim.data.geom_xpos[geom]))
-        points = np.concatenate(points)
+        points = np.concatenate([self._geom_box_corners(geom) for geom in geoms])
         return np.stack([points.min(axis=0), points.max(axis=0)])
 
     def _is_descendant(self, body: int, root: int) -> bool:

@@ -2,9 +2,10 @@
 
 ``gymnasium.make("aegis_gym/ToyEllipsoid-v0")`` gives a gripper-sized end-effector ellipsoid that
 must reach a goal position behind (level ``"II"``) or beside (level ``"I"``) an ellipsoid obstacle
-resting on a table. It implements the whole :class:`aegis_gym.envs.scene.SceneInterface`, so the real
-safety stack (segmentation grounding → ellipsoid fit → CBF → collision monitor) runs on it in
-milliseconds, and a user's own environment can copy its shape.
+resting on a table. Like SafeLIBERO it is a :class:`aegis_gym.envs.base.SceneEnv` whose ``scene``
+implements the whole :class:`aegis_gym.envs.scene.ContactScene`, so the real safety stack
+(segmentation grounding → ellipsoid fit → CBF → collision monitor) runs on it in milliseconds, and
+a user's own environment can copy its shape.
 
 Dynamics (kinematic, ``control_freq`` = 20 Hz, the same 7-D action semantics as SafeLIBERO's
 OSC_POSE): the position moves by ``speed / control_freq · a[0:3]`` (``speed`` = 0.24 m/s per unit,
@@ -29,6 +30,7 @@ Observations: ``robot0_eef_pos``, ``robot0_eef_quat`` (xyzw), ``robot0_gripper_q
 ``robot0_joint_pos`` (zeros(7): the toy has no arm), plus ``<camera>_image`` / ``_depth`` /
 ``_segmentation`` for each camera in ``cameras``. The goal is privileged: ``env.unwrapped.goal``.
 Reset needs no wait steps (nothing settles in a kinematic world); the env is its own ``scene``.
+Render on demand (``observation_images="on_request"``, ``request_images()``) works as in SafeLIBERO.
 """
 
 from __future__ import annotations
@@ -36,12 +38,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from aegis_gym.checks import count, positive_float
 from aegis_gym.envs.actions import check_pose_action
-from aegis_gym.envs.base import ObservationImages
+from aegis_gym.envs.base import (ObservationImages, SceneEnv, box_corners, check_cameras, check_render_mode,
+                                 image_shape, image_spaces)
 from aegis_gym.envs.scene import CameraFrame
 from aegis_gym.geometry import Ellipsoid, axis_angle_to_matrix, contact_function, matrix_to_quat, quat_to_matrix
 
@@ -149,13 +152,7 @@ def _yaw_matrix(yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _image_shape(size: int, name: str) -> tuple[int, int]:
-    if isinstance(size, bool) or int(size) != size or size < 8:
-        raise ValueError(f"{name} must be an int >= 8, got {size!r}")
-    return int(size), int(size)
-
-
-class ToyEllipsoidEnv(gym.Env):
+class ToyEllipsoidEnv(SceneEnv):
     """An end-effector ellipsoid reaching a goal among ellipsoid obstacles (see the module docstring).
 
     Args:
@@ -186,8 +183,6 @@ class ToyEllipsoidEnv(gym.Env):
         1
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
-
     def __init__(
         self,
         task: int = 0,
@@ -200,8 +195,8 @@ class ToyEllipsoidEnv(gym.Env):
         ee_semi_axes: tuple[float, float, float] = (0.06, 0.12, 0.11),
         ee_offset: tuple[float, float, float] = (0.0, 0.0, -0.08),
         cameras: tuple[str, ...] | list[str] = (),
-        camera_size: int = 64,
-        scene_camera_size: int = 64,
+        camera_size: int | tuple[int, int] = 64,
+        scene_camera_size: int | tuple[int, int] = 64,
         rgb: bool = True,
         depth: bool = False,
         segmentation: bool = False,
@@ -212,32 +207,26 @@ class ToyEllipsoidEnv(gym.Env):
             raise ValueError(f"task must be one of {list(range(len(TASKS)))}, got {task!r}")
         if level not in LEVELS:
             raise ValueError(f"level must be one of {list(LEVELS)}, got {level!r}")
-        if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
-            raise ValueError(f"horizon must be a positive int, got {horizon!r}")
+        count("horizon", horizon)
         for name, value in (("goal_tolerance", goal_tolerance), ("speed", speed), ("control_freq", control_freq)):
-            if not float(value) > 0.0:
-                raise ValueError(f"{name} must be > 0, got {value!r}")
-        if not float(angular_speed) >= 0.0:
-            raise ValueError(f"angular_speed must be >= 0, got {angular_speed!r}")
+            positive_float(name, value)
+        positive_float("angular_speed", angular_speed, allow_zero=True)
         self.ee_semi_axes = np.asarray(ee_semi_axes, dtype=np.float64)
         self.ee_offset = np.asarray(ee_offset, dtype=np.float64)
         if self.ee_semi_axes.shape != (3,) or not np.all(self.ee_semi_axes > 0.0):
             raise ValueError(f"ee_semi_axes must be 3 positive lengths, got {ee_semi_axes!r}")
         if self.ee_offset.shape != (3,) or not np.all(np.isfinite(self.ee_offset)):
             raise ValueError(f"ee_offset must be 3 finite numbers, got {ee_offset!r}")
-        cameras = tuple(cameras or ())
-        if any(c not in CAMERAS for c in cameras) or len(set(cameras)) != len(cameras):
-            raise ValueError(f"cameras must be distinct names from {list(CAMERAS)}, got {list(cameras)}")
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        cameras = check_cameras(cameras, CAMERAS)
+        check_render_mode(render_mode)
 
         self.task, self.level, self.horizon = int(task), level, int(horizon)
         self.goal_tolerance = float(goal_tolerance)
         self.step_length = float(speed) / float(control_freq)
         self.step_angle = float(angular_speed) / float(control_freq)
         self.cameras = cameras
-        self.camera_shape = _image_shape(camera_size, "camera_size")
-        self.scene_camera_shape = _image_shape(scene_camera_size, "scene_camera_size")
+        self.camera_shape = image_shape(camera_size, "camera_size")
+        self.scene_camera_shape = image_shape(scene_camera_size, "scene_camera_size")
         self.rgb, self.depth, self.segmentation = bool(rgb), bool(depth), bool(segmentation)
         self.render_mode = render_mode
 
@@ -268,14 +257,8 @@ class ToyEllipsoidEnv(gym.Env):
             "robot0_gripper_qpos": spaces.Box(-GRIPPER_OPEN, GRIPPER_OPEN, shape=(2,), dtype=np.float64),
             "robot0_joint_pos": spaces.Box(-np.pi, np.pi, shape=(7,), dtype=np.float64),
         }
-        h, w = self.camera_shape
-        for cam in self.cameras:
-            if self.rgb:
-                entries[f"{cam}_image"] = spaces.Box(0, 255, shape=(h, w, 3), dtype=np.uint8)
-            if self.depth:
-                entries[f"{cam}_depth"] = spaces.Box(0.0, FAR_DEPTH_M, shape=(h, w), dtype=np.float32)
-            if self.segmentation:
-                entries[f"{cam}_segmentation"] = spaces.Box(-1, 2**31 - 2, shape=(h, w), dtype=np.int32)
+        entries.update(image_spaces(self.cameras, self.camera_shape, rgb=self.rgb, depth=self.depth,
+                                    segmentation=self.segmentation, max_depth=FAR_DEPTH_M))
         return spaces.Dict(entries)
 
     @property
@@ -291,27 +274,16 @@ class ToyEllipsoidEnv(gym.Env):
         ``self.np_random`` (as SafeLIBERO). A scenario depends only on (task, level, episode).
         """
         super().reset(seed=seed)
-        options = dict(options or {})
-        unknown = set(options) - {"episode"}
-        if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; valid: ['episode']")
-        episode = options.get("episode")
-        if episode is None:
-            episode = seed if seed is not None else int(self.np_random.integers(2**31 - 1))
-        if isinstance(episode, bool) or not isinstance(episode, (int, np.integer)) or episode < 0:
-            raise ValueError(f"episode must be an int >= 0, got {episode!r}")
-        self._episode, self._steps = int(episode), 0
+        self._episode, self._steps = self._select_episode(seed, options, None), 0
         self._place(np.random.default_rng([self.task, self._episode]))
         self._ee_quat = HOME_QUAT.copy()
         self._gripper = np.array([GRIPPER_OPEN, -GRIPPER_OPEN])
         self._contacts = []
         self._contact_rows = np.zeros((0, 3), dtype=np.int64)
-        self._images.reset()
         return self._observation(render=True), self._info(self._success(), self._images.has_images)
 
     def step(self, action):
-        if self._episode < 0:
-            raise RuntimeError("call reset() before step()")
+        self._require_reset()
         action = check_pose_action(action)
         self._ee_pos = np.clip(self._ee_pos + self.step_length * action[:3], REACH_BOX[:, 0], REACH_BOX[:, 1])
         if np.any(action[3:6]):
@@ -329,15 +301,6 @@ class ToyEllipsoidEnv(gym.Env):
         truncated = self._steps >= self.horizon and not success
         render = self._images.render_next_step()
         return self._observation(render), float(success), success, truncated, self._info(success, render)
-
-    def request_images(self) -> None:
-        """Render the cameras into the next step's observation (``observation_images="on_request"``; one-shot)."""
-        self._images.request()
-
-    def render(self):
-        if self.render_mode != "rgb_array":
-            return None
-        return self.camera_frame("agentview", rgb=True).rgb
 
     # ------------------------------------------------------------------ scenario and physics
     def _place(self, rng: np.random.Generator) -> None:
@@ -420,19 +383,10 @@ class ToyEllipsoidEnv(gym.Env):
                 obs[f"{cam}_segmentation"] = np.ascontiguousarray(seg[::-1])
         return obs
 
-    def _info(self, success: bool, images_rendered: bool) -> dict[str, Any]:
-        return {
-            "suite": "toy",
-            "task": self.task,
-            "task_name": TASKS[self.task].name,
-            "instruction": TASKS[self.task].instruction,
-            "level": self.level,
-            "episode": self._episode,
-            "step": self._steps,
-            "is_success": success,
-            "obstacle": self.active_obstacle(),
-            "images_rendered": images_rendered,
-        }
+    def _scenario_info(self) -> dict[str, Any]:
+        task = TASKS[self.task]
+        return {"suite": "toy", "task": self.task, "task_name": task.name, "instruction": task.instruction,
+                "level": self.level}
 
     # ------------------------------------------------------------------ rendering
     def _camera_rays(self, camera: str, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -472,7 +426,7 @@ class ToyEllipsoidEnv(gym.Env):
             image = (colour * shade[:, None]).clip(0, 255).astype(np.uint8).reshape(*shape, 3)
         return depth.reshape(shape), seg.reshape(shape), image
 
-    # ------------------------------------------------------------------ SceneInterface
+    # ------------------------------------------------------------------ scene interface
     def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
         return self._ee_pos.copy(), self._ee_quat.copy()
 
@@ -532,7 +486,8 @@ class ToyEllipsoidEnv(gym.Env):
 
     def object_support(self, name: str) -> str:
         """Every toy obstacle rests on the table: ``""``."""
-        self._index(name)
+        if name not in self._names:
+            raise ValueError(f"unknown object {name!r}; objects: {self._names}")
         return ""
 
     def task_objects(self) -> list[str]:
@@ -564,8 +519,7 @@ class ToyEllipsoidEnv(gym.Env):
 
     def obstacle_geom_corners(self, obstacle: str) -> np.ndarray:
         ellipsoid = self._obstacle(self._index(obstacle))
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
-        return (signs * ellipsoid.semi_axes) @ ellipsoid.rotation.T + ellipsoid.center
+        return box_corners(ellipsoid.semi_axes, ellipsoid.rotation, ellipsoid.center)
 
     def workspace_bounds(self) -> np.ndarray:
         return WORKSPACE.copy()
