@@ -91,6 +91,11 @@ def overlapping_scene(bodies_count: int, obstacle_count: int) -> tuple[list[Prot
     return bodies, obstacles
 
 
+def model_twist(cbf: EllipsoidCBF, action: np.ndarray) -> np.ndarray:
+    """The commanded EE twist of the filter's model: [action[0:3] m/s, rotation_rate·action[3:6] rad/s]."""
+    return np.concatenate([action[:3], cbf.rotation_rate * np.asarray(action[3:6])])
+
+
 def pair_values(bodies: list[ProtectedEllipsoid], obstacles: list[Ellipsoid], zs: np.ndarray) -> list:
     """Per (body, obstacle) pair, in the filter's row order: (barrier with pivot = the body frame's origin, z, body)."""
     return [(barrier(body.ellipsoid, obstacle, zs[k, j], pivot=body.ellipsoid.center - body.lever), zs[k, j], body)
@@ -101,7 +106,8 @@ def row_residuals(cbf: EllipsoidCBF, action: np.ndarray, values: list, zs_after:
     """ḣ + α(h − margin) of every row in the filter's model at ``action``: g·(T·action + d) + μ·ż + α(h − margin)."""
     residuals = []
     for (value, z, body), z_after in zip(values, zs_after.reshape(-1, 3)):
-        twist = action[:6] if body.twist_map is None else body.twist_map @ action[:6]
+        commanded = model_twist(cbf, action)
+        twist = commanded if body.twist_map is None else body.twist_map @ commanded
         twist = twist + (0.0 if body.drift is None else body.drift)
         h_rate = value.dh_dp @ twist[:3] + value.dh_dtheta @ twist[3:] + value.dh_dz @ z_rate(z, z_after, cbf.dt)
         residuals.append(h_rate + cbf.alpha * (value.h - cbf.margin))

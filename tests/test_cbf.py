@@ -172,7 +172,7 @@ def nearby_obstacle(cbf: EllipsoidCBF, ee_pos: np.ndarray, ee_quat: np.ndarray, 
 
 def toward(ee_pos: np.ndarray, obstacle: Ellipsoid, speed: float = 1.0) -> np.ndarray:
     direction = obstacle.center - ee_pos
-    return np.concatenate([speed * direction / np.linalg.norm(direction), RNG.uniform(-0.5, 0.5, 3), [0.7]])
+    return np.concatenate([speed * direction / np.linalg.norm(direction), RNG.uniform(-0.05, 0.05, 3), [0.7]])  # ±0.5 rad/s
 
 
 def step_values(cbf: EllipsoidCBF, ee_pos, ee_quat, obstacles) -> tuple[list, list]:
@@ -186,7 +186,7 @@ def design_action(action, cbf: EllipsoidCBF, ee_pos, ee_quat, values, zs) -> np.
     """The reference QP's applied action (cvxpy + Clarabel, the paper's coordinates) for the gripper rows."""
     return reference_qp(action, cbf.ee_ellipsoid(ee_pos, ee_quat).rotation,
                         [ReferencePair(value, z) for value, z in zip(values, zs)],
-                        mode=cbf.mode, rotation=cbf.rotation, gain=cbf.gain).action
+                        mode=cbf.mode, rotation=cbf.rotation, gain=cbf.gain, rotation_rate=cbf.rotation_rate).action
 
 
 def z_rate(before: np.ndarray, after: np.ndarray, dt: float) -> np.ndarray:
@@ -237,7 +237,8 @@ def test_closed_form_matches_a_general_qp_solver_and_satisfies_the_row(mode: str
         # The row holds on the output (active: with equality), including the z motion; in
         # translational mode the applied rotation (the nominal's, kept) is part of it.
         z_dot = z_rate(zs[0], cbf.virtual_states[0, 0], cbf.dt)
-        row = values[0].dh_dp @ safe[:3] + values[0].dh_dtheta @ safe[3:6] + values[0].dh_dz @ z_dot
+        row = (values[0].dh_dp @ safe[:3] + cbf.rotation_rate * values[0].dh_dtheta @ safe[3:6]
+               + values[0].dh_dz @ z_dot)
         residual = row + cbf.alpha * values[0].h
         assert residual >= -1e-9
         if report.intervened:
@@ -262,7 +263,8 @@ def test_several_obstacles_match_a_general_qp_solver(mode: str) -> None:
         assert report.intervened and report.feasible and report.h.shape == (count,)
         assert report.h_min == pytest.approx(min(value.h for value in values))
         for value, z, z_after in zip(values, zs, cbf.virtual_states[0]):
-            row = value.dh_dp @ safe[:3] + value.dh_dtheta @ safe[3:6] + value.dh_dz @ z_rate(z, z_after, cbf.dt)
+            turn = cbf.rotation_rate * value.dh_dtheta
+            row = value.dh_dp @ safe[:3] + turn @ safe[3:6] + value.dh_dz @ z_rate(z, z_after, cbf.dt)
             assert row + cbf.alpha * value.h >= -1e-7
 
 
@@ -323,9 +325,10 @@ def test_rotation_sent_to_the_controller_is_world_frame() -> None:
     correction = safe[3:6] - nominal[3:6]
     np.testing.assert_allclose(correction / np.linalg.norm(correction),
                                world_gradient / np.linalg.norm(world_gradient), atol=1e-6)
-    # Same multiplier as the translation correction (W is isotropic on both blocks).
+    # One multiplier λ: the translation moves by λη/w, the rotation (r rad/s per unit, weight w·r²) by λζ/(w·r).
     value = barrier(cbf.ee_ellipsoid(ee_pos, ee_quat), obstacle, z, pivot=ee_pos)
-    np.testing.assert_allclose((safe[:3] - nominal[:3]) / value.dh_dp, correction / world_gradient, rtol=1e-5)
+    np.testing.assert_allclose((safe[:3] - nominal[:3]) / value.dh_dp, cbf.rotation_rate * correction / world_gradient,
+                               rtol=1e-5)
 
 
 def test_virtual_states_persist_reinitialise_and_reset() -> None:
@@ -366,7 +369,7 @@ def test_infeasible_rows_fall_back_to_the_least_violating_action_without_raising
     v_x + 0.08ω_y = 0; the fallback is the point of that plane closest to the nominal
     (the other entries keep their nominal values). (Before the action box, the fallback stopped.)
     """
-    cbf = EllipsoidCBF(ee_semi_axes=(0.05, 0.05, 0.05))
+    cbf = EllipsoidCBF(ee_semi_axes=(0.05, 0.05, 0.05), rotation_rate=1.0)  # 1 rad/s per unit keeps the numbers simple
     ee_pos, ee_quat = np.array([0.0, 0.0, 0.92]), matrix_to_quat(GRIPPER_DOWN)  # EE sphere centred at z = 1.0
     obstacles = [Ellipsoid.sphere([0.09, 0.0, 1.0], 0.05), Ellipsoid.sphere([-0.09, 0.0, 1.0], 0.05)]
     action = np.array([0.2, 0.1, 0.0, 0.1, 0.0, 0.0, 0.6])
@@ -403,9 +406,9 @@ def test_margin_keeps_h_above_it_at_rest() -> None:
 
 def simulate(seed: int, mode: str, obstacle_count: int, rotation_speed: float = 0.0, margin: float = 0.0,
              filtered: bool = True, steps: int = 60) -> tuple[float, int]:
-    """The filter's own kinematic model: p ← p + dt·a[0:3], R ← exp(dt·[a[3:6]]×)R (world frame).
+    """The filter's own kinematic model: p ← p + dt·a[0:3], R ← exp(dt·r·[a[3:6]]×)R (world frame).
 
-    One action unit is 1 m/s (= gain·R·u_v per second) and 1 rad/s. The nominal controller
+    One action unit is 1 m/s (= gain·R·u_v per second) and r = ``rotation_rate`` rad/s. The nominal controller
     heads straight for a goal behind the obstacles (|a| ≤ 1) with a constant random rotation.
     Returns the smallest Perram–Wertheim contact value over the run (< 1 ⇔ the true ellipsoids
     overlap; computed without the barrier) and the number of steps the filter intervened.
@@ -423,7 +426,7 @@ def simulate(seed: int, mode: str, obstacle_count: int, rotation_speed: float = 
                               semi_axes=rng.uniform(0.02, 0.1, size=3))
         if contact_function(ee, candidate) > 1.05:
             obstacles.append(candidate)
-    spin = rng.uniform(-1.0, 1.0, size=3) * rotation_speed
+    spin = rng.uniform(-1.0, 1.0, size=3) * rotation_speed / cbf.rotation_rate  # rotation_speed in rad/s
     closest, interventions = np.inf, 0
     for _ in range(steps):
         action = np.concatenate([np.clip(3.0 * (goal - position), -1.0, 1.0), spin, [-1.0]])
@@ -431,7 +434,7 @@ def simulate(seed: int, mode: str, obstacle_count: int, rotation_speed: float = 
             action, report = cbf.filter(action, position, matrix_to_quat(rotation), obstacles)
             interventions += report.intervened
         position = position + cbf.dt * action[:3]
-        rotation = axis_angle_to_matrix(cbf.dt * action[3:6]) @ rotation
+        rotation = axis_angle_to_matrix(cbf.dt * cbf.rotation_rate * action[3:6]) @ rotation
         ee = cbf.ee_ellipsoid(position, matrix_to_quat(rotation))
         closest = min(closest, *(contact_function(ee, obstacle) for obstacle in obstacles))
     return closest, interventions

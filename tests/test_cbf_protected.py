@@ -9,6 +9,7 @@ import pytest
 from cbf_scenes import (
     RNG,
     frame_pose,
+    model_twist,
     near_obstacle,
     numerical_h_rate,
     random_bodies,
@@ -97,7 +98,8 @@ def test_every_row_holds_under_finite_differences_of_the_applied_motion(mode: st
             continue
         for k, (body, (position, rotation)) in enumerate(zip(bodies, poses)):
             local = body.ellipsoid.to_frame(position, matrix_to_quat(rotation))
-            twist = safe[:6] if body.twist_map is None else body.twist_map @ safe[:6]
+            commanded = model_twist(cbf, safe)
+            twist = commanded if body.twist_map is None else body.twist_map @ commanded
             twist = twist + (0.0 if body.drift is None else body.drift)
             for j, obstacle in enumerate(obstacles):
                 z = before[k, j]

@@ -130,7 +130,7 @@ def filter_and_reference(cbf: EllipsoidCBF, bodies, obstacles, action, ee_rotati
     safe, report = cbf.filter_protected(action, bodies, obstacles)
     expected = reference_qp(action, ee_rotation, [ReferencePair(value, z, body.twist_map, body.drift)
                                                   for value, z, body in values],
-                            mode=cbf.mode, rotation=cbf.rotation, margin=cbf.margin)
+                            mode=cbf.mode, rotation=cbf.rotation, margin=cbf.margin, rotation_rate=cbf.rotation_rate)
     return safe, report, expected, values, zs
 
 
@@ -146,7 +146,8 @@ def test_filter_matches_the_reference_on_random_row_sets(mode: str, rotation: st
             bodies, _ = random_bodies(bodies_count)
             obstacles = [near_obstacle(bodies[int(RNG.integers(bodies_count))].ellipsoid)
                          for _ in range(obstacle_count)]
-        cbf = EllipsoidCBF(mode=mode, rotation=rotation, margin=0.001)
+        # the paper's rotation model on every fourth case: a weak rotation leaves more rows infeasible (the fallback)
+        cbf = EllipsoidCBF(mode=mode, rotation=rotation, margin=0.001, rotation_rate=1.0 if case % 4 == 1 else 10.0)
         action = np.concatenate([RNG.uniform(-1.2, 1.2, 6), [0.4]])
         ee_rotation = axis_angle_to_matrix(RNG.normal(size=3))  # the reference's u_v frame: any rotation
         safe, report, expected, values, zs = filter_and_reference(cbf, bodies, obstacles, action, ee_rotation)
@@ -175,7 +176,8 @@ def test_filter_matches_the_reference_on_random_row_sets(mode: str, rotation: st
 
 def lever_arm_case(h_gap: float) -> tuple[ProtectedEllipsoid, Ellipsoid]:
     """A link sphere that the EE rotation ω_z swings toward +x at 2 m/s per rad/s, while EE translation moves it at
-    0.1 m/s per m/s: an obstacle h_gap ahead in +x (centre-to-centre z is optimal for spheres: no tangent)."""
+    0.1 m/s per m/s: an obstacle h_gap ahead in +x (centre-to-centre z is optimal for spheres: no tangent).
+    The filters of these cases read one rotation unit as 1 rad/s (``rotation_rate=1``), which keeps the numbers plain."""
     twist_map = np.zeros((6, 6))
     twist_map[:3, :3] = 0.1 * np.eye(3)
     twist_map[0, 5] = 2.0
@@ -186,7 +188,7 @@ def lever_arm_case(h_gap: float) -> tuple[ProtectedEllipsoid, Ellipsoid]:
 def test_translational_keep_reduces_a_rotation_that_makes_the_rows_infeasible() -> None:
     link, obstacle = lever_arm_case(0.01)  # h = 0.01: the link may approach at α·h = 0.1 m/s
     action = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0, -1.0])  # pure ω_z: the link at 2 m/s into the obstacle
-    keep = EllipsoidCBF(mode="translational")
+    keep = EllipsoidCBF(mode="translational", rotation_rate=1.0)
     safe, report = keep.filter_protected(action, [link], [obstacle])
     # 0.1·v_x + 2·s ≤ 0.1 needs s ≤ 0.1 at v_x = −1: the rows with the full rotation are infeasible.
     assert report.feasible and report.fallback == "none" and 0.0 < report.rotation_scale < 0.1
@@ -194,9 +196,10 @@ def test_translational_keep_reduces_a_rotation_that_makes_the_rows_infeasible() 
     np.testing.assert_allclose(safe[3:6], [0.0, 0.0, report.rotation_scale], atol=1e-15)
     value = barrier(link.ellipsoid, obstacle, np.array([1.0, 0.0, 0.0]))
     expected = reference_qp(action, np.eye(3), [ReferencePair(value, np.array([1.0, 0.0, 0.0]), link.twist_map)],
-                            mode="translational")
+                            mode="translational", rotation_rate=1.0)
     np.testing.assert_allclose(safe, expected.action, atol=1e-6)
-    zero, zero_report = EllipsoidCBF(mode="translational", rotation="zero").filter_protected(action, [link], [obstacle])
+    zero, zero_report = EllipsoidCBF(mode="translational", rotation="zero", rotation_rate=1.0).filter_protected(
+        action, [link], [obstacle])
     assert zero_report.feasible and zero_report.rotation_scale == 0.0 and not zero_report.intervened
     np.testing.assert_array_equal(zero, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
 
@@ -204,7 +207,7 @@ def test_translational_keep_reduces_a_rotation_that_makes_the_rows_infeasible() 
 def test_when_even_no_rotation_is_infeasible_the_fallback_minimises_the_violation() -> None:
     link, obstacle = lever_arm_case(-0.05)  # penetrating: needs 0.1·v_x + 2·s ≤ −0.5, at best −0.1
     action = np.array([0.3, 0.2, 0.0, 0.0, 0.0, 1.0, 0.5])
-    safe, report = EllipsoidCBF(mode="translational").filter_protected(action, [link], [obstacle])
+    safe, report = EllipsoidCBF(mode="translational", rotation_rate=1.0).filter_protected(action, [link], [obstacle])
     assert not report.feasible and report.fallback == "infeasible" and report.intervened
     np.testing.assert_allclose(safe, [-1.0, 0.2, 0.0, 0.0, 0.0, 0.0, 0.5], atol=1e-9)  # v_y stays nominal
     assert report.rotation_scale == pytest.approx(0.0, abs=1e-12) and report.binding == (("link5", 0),)
@@ -216,7 +219,7 @@ def test_full_mode_row_with_bounds_active_matches_the_reference_and_stays_in_the
     position, quat = np.array([0.0, 0.0, 0.92]), matrix_to_quat(GRIPPER_DOWN)
     obstacle = Ellipsoid(center=[0.16, 0.02, 1.0], rotation=axis_angle_to_matrix([0.3, 0.1, 0.2]),
                          semi_axes=[0.05, 0.05, 0.05])
-    action = np.array([1.0, -1.0, 1.0, 0.9, -0.9, 0.9, 1.0])
+    action = np.array([1.0, -1.0, 1.0, 0.09, -0.09, 0.09, 1.0])  # ≈ 0.9 rad/s per axis
     cbf.filter(np.zeros(7), position, quat, [obstacle])
     z = cbf.virtual_states[0, 0]
     value = barrier(cbf.ee_ellipsoid(position, quat), obstacle, z, pivot=position)
@@ -248,12 +251,13 @@ def test_translational_keep_never_lets_the_rotation_break_the_condition() -> Non
         action = np.concatenate([RNG.uniform(-0.3, 0.3, 3), RNG.uniform(-1.0, 1.0, 3), [-1.0]])
         safe, report = cbf.filter(action, position, quat, [obstacle])
         z_dot = z_rate(z, cbf.virtual_states[0, 0], cbf.dt)
-        residual = value.dh_dp @ safe[:3] + value.dh_dtheta @ safe[3:6] + value.dh_dz @ z_dot + cbf.alpha * value.h
+        turn = cbf.rotation_rate * value.dh_dtheta  # the model's ḣ per rotation unit
+        residual = value.dh_dp @ safe[:3] + turn @ safe[3:6] + value.dh_dz @ z_dot + cbf.alpha * value.h
         assert report.feasible and residual >= -1e-9
         checked += 1
         tangent = value.dh_dz - z * (value.dh_dz @ z)
         translation_only = value.dh_dp @ action[:3] + cbf.k * tangent @ tangent + cbf.alpha * value.h
-        broken_before += translation_only >= 0.0 and translation_only + value.dh_dtheta @ action[3:6] < -1e-9
+        broken_before += translation_only >= 0.0 and translation_only + turn @ action[3:6] < -1e-9
     assert checked == 400 and broken_before >= 4
 
 

@@ -5,8 +5,14 @@ Frames and units:
 
 - ``action[0:3]`` is the end-effector (EE) translation command and ``action[3:6]`` the
   axis-angle rotation command, both in the world (= robot base) frame; ``action[6]`` is the
-  gripper, passed through. The model reads the commanded EE twist as ξ = action[0:6] with one
-  unit = 1 m/s and 1 rad/s (the ``gain`` only sets the QP's weights, see below).
+  gripper, passed through. The model reads the commanded EE twist as ξ = [action[0:3],
+  r·action[3:6]]: one unit = 1 m/s and r = ``rotation_rate`` rad/s. OSC_POSE moves its target
+  0.05 m or 0.5 rad per unit and step (0.05 s), so r = 10 rad/s is the rotation that matches the
+  translation's 1 m/s; measured in SafeLIBERO, the EE follows at ≈ 0.25 m/s and ≈ 2.3 rad/s per
+  unit, so both are conservative by the same factor ≈ 4. The paper's model (r = 1) treats the
+  rotation as 10 times weaker than it is and under-predicts how fast a rotation moves the gripper
+  and the arm into an obstacle (docs/design.md, "The rotation rate"). The ``gain`` only sets the
+  QP's weights, see below.
 - A :class:`ProtectedEllipsoid` k is rigidly attached to a robot frame F; its lever
   ℓ_k = c_k − p_F is the vector from F's origin to the ellipsoid's centre (world frame). F's
   world twist is the affine map [v_F; ω_F] = T_k ξ + d_k (T_k = I, d_k = 0 for the gripper and a
@@ -19,8 +25,9 @@ Rows. With η, ζ, μ the gradients of h (:mod:`aegis_gym.cbf.barrier`) and g = 
 
 so the row is (gT)·ξ + t·u_z + g·d + α(h − margin) ≥ 0 with the tangent t = (I − zzᵀ)μ.
 
-The QP (the paper's weights in action coordinates: w = 1/(25·gain²) on each motion entry, 1 on
-u_z; reference ξ_ref = nominal action, u_z,ref = kμ). The three entries of u_z enter only their
+The QP (the paper's weights, on the model twist: in action coordinates w = 1/(25·gain²) on each
+translation entry, w·r² on each rotation entry (r = ``rotation_rate``), 1 on u_z; reference
+x_ref = nominal action, u_z,ref = kμ). The three entries of u_z enter only their
 own row, so u_z = kμ + σ·t/‖t‖ + (a part orthogonal to t that stays at its reference at no cost):
 one scalar σ per row, weight 1, with t·u_z = k‖t‖² + ‖t‖σ. The decision is y = [motion, σ₁…σₘ]:
 
@@ -43,10 +50,9 @@ needed; ``rotation_scale`` reports s.
 
 Fallback (``feasible=False``, never an exception). When no action in the box satisfies every
 row, the filter applies the box action that minimises the worst row violation and, among those,
-is closest to the nominal: the same QP with one common slack s ≥ 0 added to every row, priced
-ρ·s + s² with ρ = :data:`FALLBACK_PENALTY` (an exact penalty: s equals the smallest achievable
-worst violation whenever ρ exceeds the row multipliers). In translational keep mode the rotation
-scale is a variable of the fallback too. If the rows are not finite (a numerical overflow) or
+is closest to the nominal, by its definition in two stages: an LP for the smallest worst
+violation s* (:func:`~aegis_gym.cbf.qp.least_violation`), then the QP with every row relaxed by
+s*. In translational keep mode the rotation scale is a variable of the fallback too. If the rows are not finite (a numerical overflow) or
 the solver fails, the filter stops the motion (zero translation and rotation, gripper kept).
 ``fallback`` in the report says which.
 """
@@ -63,7 +69,7 @@ from typing import NamedTuple
 import numpy as np
 
 from aegis_gym.cbf.barrier import barrier_terms, shape_entries
-from aegis_gym.cbf.qp import solve_rows
+from aegis_gym.cbf.qp import least_violation, solve_rows
 from aegis_gym.geometry import Ellipsoid
 from aegis_gym.geometry._checks import finite_array, positive_float, value_text
 from aegis_gym.geometry.rotations import quat_to_matrix, quat_to_matrix_entries
@@ -71,7 +77,6 @@ from aegis_gym.geometry.rotations import quat_to_matrix, quat_to_matrix_entries
 __all__ = [
     "DEFAULT_EE_OFFSET",
     "DEFAULT_EE_SEMI_AXES",
-    "FALLBACK_PENALTY",
     "FALLBACKS",
     "GRIPPER",
     "MODES",
@@ -91,10 +96,15 @@ GRIPPER = "gripper"
 
 DEFAULT_EE_SEMI_AXES = (0.06, 0.12, 0.11)
 DEFAULT_EE_OFFSET = (0.0, 0.0, -0.08)
+ROTATION_RATE = 10.0
+"""rad/s per rotation action unit: OSC_POSE's 0.5 rad per unit and 0.05 s step (the translation's 1 m/s is 0.05 m per step)."""
 PAPER_VELOCITY_WEIGHT = 1.0 / 25.0
 """The paper's weight on u_v and u_ω (the weight on u_z is 1)."""
 
-FALLBACK_PENALTY = 1e6
+_RELAXATION_TOLERANCE = 1e-9
+"""Slack (relative) added to the least worst violation s* when the fallback's QP relaxes the rows by it."""
+_BINDING_TOLERANCE = 1e-7
+"""A fallback row binds when its violation is within this (relative) of the least worst violation."""
 """ρ, the price per unit of the fallback's common slack (far above any row multiplier)."""
 
 QUAT_NORM_TOLERANCE = 1e-3
@@ -287,6 +297,9 @@ class EllipsoidCBF:
             the paper's authors' behaviour).
         action_bound: the box |action[i]| ≤ action_bound (i = 0..5) inside the QP (> 0).
         max_virtual_rate: bound on each row's σ, the virtual vector's extra turn rate (1/s, > 0).
+        rotation_rate: the model's angular velocity per rotation action unit (rad/s, > 0): 10 =
+            OSC_POSE's 0.5 rad target step, consistent with the translation's 1 m/s (default);
+            1 = the paper's model, which under-predicts rotations tenfold.
 
     Each (protected body, obstacle) pair keeps its own z between calls, keyed by the body's
     name and the obstacle's position in the list. When the number of obstacles changes every z
@@ -319,6 +332,7 @@ class EllipsoidCBF:
         rotation: str = "keep",
         action_bound: float = 1.0,
         max_virtual_rate: float = 10.0,
+        rotation_rate: float = ROTATION_RATE,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}; got {mode!r}")
@@ -340,19 +354,24 @@ class EllipsoidCBF:
         self.margin = positive_float("margin", margin, allow_zero=True)
         self.action_bound = positive_float("action_bound", action_bound)
         self.max_virtual_rate = positive_float("max_virtual_rate", max_virtual_rate)
+        self.rotation_rate = positive_float("rotation_rate", rotation_rate)
         self._inv_semi_axes = tuple((1.0 / semi_axes).tolist())
         self._offset = tuple(self.ee_offset.tolist())
         self._weight = PAPER_VELOCITY_WEIGHT / self.gain**2
         self._full = mode == "full"
         self._keep = mode == "translational" and rotation == "keep"
-        self._inverse_weight = 1.0 / self._weight
+        # the paper's weights are on the model twist (m/s and rad/s alike): a rotation unit, rotation_rate rad/s,
+        # costs rotation_rate² times a translation unit, so the filter turns the gripper only where moving cannot do
+        self._rotation_weight = self._weight * self.rotation_rate**2
+        weights = [self._weight] * 3 + ([self._rotation_weight] * 3 if mode == "full" else [])
+        self._inverse_weights = [1.0 / weight for weight in weights]
         self._motion = 6 if self._full else 3
         self._z: dict[tuple[str, int], tuple[float, float, float]] = {}
         self._names: tuple[str, ...] = ()
         self._obstacle_count = 0
         self._constants: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
         self._constant_sources: list[Ellipsoid] = []
-        self._box = ([self._weight] * self._motion, [-self.action_bound] * self._motion,
+        self._box = (weights, [-self.action_bound] * self._motion,
                      [self.action_bound] * self._motion)  # weights and bounds of the motion entries
 
     def reset(self) -> None:
@@ -510,7 +529,7 @@ class EllipsoidCBF:
 
     def _rows(self, bodies: list[_Body], constants: list[tuple]) -> list[_Row]:
         """One :class:`_Row` per (body, obstacle) pair, bodies outer."""
-        alpha, margin, k = self.alpha, self.margin, self.k
+        alpha, margin, k, rate = self.alpha, self.margin, self.k, self.rotation_rate
         rows = []
         for name, rotation, inv_semi_axes, center, lever, twist_columns, drift in bodies:
             for index, (obstacle_center, obstacle_shape) in enumerate(constants):
@@ -530,6 +549,8 @@ class EllipsoidCBF:
                     coefficient = gradient
                 else:
                     coefficient = tuple([sum(map(mul, gradient, column)) for column in twist_columns])
+                if rate != 1.0:  # ξ's rotation part is rotation_rate·action[3:6]
+                    coefficient = (*coefficient[:3], rate * coefficient[3], rate * coefficient[4], rate * coefficient[5])
                 if drift is not None:
                     constant += sum(map(mul, gradient, drift))
                 mu_z = mu[0] * z[0] + mu[1] * z[1] + mu[2] * z[2]
@@ -578,7 +599,7 @@ class EllipsoidCBF:
         reduce = keep and any(rotation)
         if reduce:  # the rotation becomes s·r, s ∈ [0, 1], priced like the rotation it removes
             turns = [row.coefficient[3] * r0 + row.coefficient[4] * r1 + row.coefficient[5] * r2 for row in rows]
-            weights = [*weights, self._weight * (r0 * r0 + r1 * r1 + r2 * r2)]
+            weights = [*weights, self._rotation_weight * (r0 * r0 + r1 * r1 + r2 * r2)]
             reference, lower, upper = [*reference, 1.0], [*lower, 0.0], [*upper, 1.0]
             qp_rows = [(*row, turn) for row, turn in zip(qp_rows, turns)]
             bounds = [value + turn for value, turn in zip(bounds, turns)]
@@ -588,12 +609,17 @@ class EllipsoidCBF:
                 return (self._action(x, rotation, x[motion], nominal), sigmas, active,
                         _Outcome(True, True, used, "none", x[motion], clipped, solver))
         reason = "infeasible" if status == "infeasible" else "solver"
-        # Fallback: one common slack s ≥ 0 in every row, priced ρ·s + s² (reference −ρ/2, weight 1).
-        weights, reference = [*weights, 1.0], [*reference, -0.5 * FALLBACK_PENALTY]
-        lower, upper = [*lower, 0.0], [*upper, math.inf]
-        qp_rows = [(*row, 1.0) for row in qp_rows]
-        x, sigmas, status, used, solver, active = solve_rows(weights, reference, lower, upper, qp_rows, norms, bounds,
+        # Fallback, by its definition: the smallest worst violation s* (an LP), then the QP with every row
+        # relaxed by s* (the closest action among the least violating ones).
+        worst = least_violation(lower, upper, qp_rows, norms, bounds, rate)
+        if worst is None:
+            return self._stop(nominal, count, _Outcome(True, False, count, "solver", 0.0, clipped, "none"))
+        relaxed = [bound - worst - _RELAXATION_TOLERANCE * (1.0 + abs(bound)) for bound in bounds]
+        x, sigmas, status, used, solver, active = solve_rows(weights, reference, lower, upper, qp_rows, norms, relaxed,
                                                              rate)
+        # the binding rows of a fallback are the ones left at the worst violation
+        active = [sum(map(mul, row, x)) + norm * sigma - bound <= -worst + _BINDING_TOLERANCE * (1.0 + abs(bound))
+                  for row, norm, sigma, bound in zip(qp_rows, norms, sigmas, bounds)]
         if status != "optimal":
             return self._stop(nominal, count, _Outcome(True, False, used, "solver", 0.0, clipped, solver))
         scale = x[motion] if reduce else scale
@@ -612,11 +638,10 @@ class EllipsoidCBF:
         residual = sum(map(mul, coefficient, nominal)) + constant  # map stops at the 6 motion entries
         if residual >= 0.0:
             return nominal[:], [0.0], [False], _PASSED
-        inverse_weight = self._inverse_weight
+        inverse_weights = self._inverse_weights
         moved = coefficient[:self._motion]
-        lam = -residual / (inverse_weight * sum(map(mul, moved, moved)) + norm * norm)
-        step = lam * inverse_weight
-        x = [value + step * a for value, a in zip(nominal, moved)]
+        lam = -residual / (sum([a * a * v for a, v in zip(moved, inverse_weights)]) + norm * norm)
+        x = [value + lam * a * v for value, a, v in zip(nominal, moved, inverse_weights)]
         if not (max(map(abs, x)) <= self.action_bound and lam * norm <= self.max_virtual_rate):
             return None
         return x + nominal[len(x):], [lam * norm], [True], _PROJECTED

@@ -163,6 +163,39 @@ def solve_rows(
     return x, sigma, status, count, "daqp", active
 
 
+def least_violation(
+    lower: list[float],
+    upper: list[float],
+    rows: Sequence[Sequence[float]],
+    tangent_norms: list[float],
+    bounds: list[float],
+    max_virtual_rate: float,
+) -> float | None:
+    """The smallest s ≥ 0 with every row satisfiable up to s in the box: min s s.t. rᵢ·x + ‖tᵢ‖σᵢ + s ≥ boundᵢ.
+
+    An LP (scipy's HiGHS), solved only when the rows are infeasible: the fallback's first stage.
+    Returns ``None`` when the LP solver fails.
+
+    Example:
+        >>> least_violation([-1.0], [1.0], [[1.0], [-1.0]], [0.0, 0.0], [1.5, 1.5], 10.0)  # x ≥ 1.5 and x ≤ −1.5
+        1.5
+    """
+    from scipy.optimize import linprog
+
+    size, count = len(lower), len(rows)
+    objective = np.zeros(size + count + 1)
+    objective[-1] = 1.0
+    inequality = np.zeros((count, size + count + 1))  # −(r·x + ‖t‖σ + s) ≤ −bound
+    for index, (row, norm) in enumerate(zip(rows, tangent_norms)):
+        inequality[index, :size] = -np.asarray(row, dtype=np.float64)[:size]
+        inequality[index, size + index] = -norm
+        inequality[index, -1] = -1.0
+    limits = [*zip(lower, upper), *[(0.0, max_virtual_rate)] * count, (0.0, None)]
+    result = linprog(objective, A_ub=inequality, b_ub=-np.asarray(bounds, dtype=np.float64), bounds=limits,
+                     method="highs")
+    return float(result.x[-1]) if result.status == 0 else None
+
+
 def one_row(
     row: Sequence[float],
     weights: Sequence[float],

@@ -21,7 +21,7 @@ from typing import NamedTuple
 import numpy as np
 
 from aegis_gym.cbf.barrier import BarrierValue
-from aegis_gym.cbf.filter import PAPER_VELOCITY_WEIGHT
+from aegis_gym.cbf.filter import PAPER_VELOCITY_WEIGHT, ROTATION_RATE
 
 __all__ = ["BACKENDS", "ReferencePair", "ReferenceSolution", "reference_qp"]
 
@@ -68,6 +68,7 @@ def reference_qp(
     margin: float = 0.0,
     action_bound: float = 1.0,
     max_virtual_rate: float = 10.0,
+    rotation_rate: float = ROTATION_RATE,
     backend: str = "clarabel",
 ) -> ReferenceSolution:
     """Solve one control step's QP as the paper writes it (plus box, virtual-rate bound, fallback).
@@ -76,8 +77,9 @@ def reference_qp(
         action: (7,) nominal action.
         ee_rotation: (3, 3) end-effector rotation Rᵢ (the frame of u_v).
         pairs: one :class:`ReferencePair` per row.
-        mode, rotation, alpha, k, gain, margin, action_bound, max_virtual_rate: as in
-            :class:`~aegis_gym.cbf.filter.EllipsoidCBF`.
+        mode, rotation, alpha, k, gain, margin, action_bound, max_virtual_rate, rotation_rate: as in
+            :class:`~aegis_gym.cbf.filter.EllipsoidCBF` (the model twist's rotation is
+            rotation_rate·gain·u_ω, and W weighs u_ω by rotation_rate²/25: the same weights on the twist).
         backend: one of :data:`BACKENDS`. ``"qpsolvers"`` solves only the first QP and raises
             ``RuntimeError`` when it has no answer (a timing reference for feasible steps).
 
@@ -91,13 +93,17 @@ def reference_qp(
     count = len(pairs)
     motion = 6 if full else 3
     kept = np.zeros(3) if full or rotation == "zero" else np.clip(action[3:6], -action_bound, action_bound)
-    # ξ = E·u_decision + kept-rotation part; E maps u_v (and u_ω) to the commanded twist.
-    twist_of_u = np.zeros((6, motion))
-    twist_of_u[:3, :3] = gain * ee_rotation
+    # ξ = E·u_decision + kept-rotation part; E maps u_v (and u_ω) to the commanded twist; the action is
+    # A·u_decision (the model reads its rotation part as rotation_rate rad/s per unit).
+    action_of_u = np.zeros((6, motion))
+    action_of_u[:3, :3] = gain * ee_rotation
     if full:
-        twist_of_u[3:, 3:] = gain * np.eye(3)
+        action_of_u[3:, 3:] = gain * np.eye(3)
+    twist_of_u = action_of_u.copy()
+    twist_of_u[3:] *= rotation_rate
     size = motion + 3 * count
-    weights = np.concatenate([np.full(motion, PAPER_VELOCITY_WEIGHT), np.ones(3 * count)])
+    motion_weights = [PAPER_VELOCITY_WEIGHT] * 3 + [PAPER_VELOCITY_WEIGHT * rotation_rate**2] * (motion - 3)
+    weights = np.concatenate([motion_weights, np.ones(3 * count)])
     reference = np.concatenate([ee_rotation.T @ action[:3] / gain, action[3:motion] / gain]
                                + [k * pair.value.dh_dz for pair in pairs])
     rows = np.zeros((count, size))  # rows @ u + constants (+ turns·s) ≥ 0
@@ -113,22 +119,22 @@ def reference_qp(
         rows[index, block] = tangent
         drift = 0.0 if pair.drift is None else float(gradient @ pair.drift)
         constants[index] = drift + alpha * (value.h - margin)
-        turns[index] = float(mapped[3:] @ kept)
+        turns[index] = rotation_rate * float(mapped[3:] @ kept)
         norm = np.linalg.norm(tangent)
         if norm > 0.0:  # t̂·(u_z − kμ) ≤ max_virtual_rate
             virtual_row = np.zeros(size)
             virtual_row[block] = tangent / norm
             virtual_rows.append(virtual_row)
             virtual_bounds.append(max_virtual_rate + k * float(tangent @ value.dh_dz) / norm)
-    box = twist_of_u if full else twist_of_u[:3]  # |ξᵢ| ≤ action_bound for the decided entries
+    box = action_of_u if full else action_of_u[:3]  # |actionᵢ| ≤ action_bound for the decided entries
     box_rows = np.hstack([np.vstack([box, -box]), np.zeros((2 * len(box), 3 * count))])
     limits = np.vstack([box_rows] + [row[None] for row in virtual_rows])  # limits @ u ≤ limit_bounds
     limit_bounds = np.concatenate([np.full(len(box_rows), action_bound), virtual_bounds])
 
     def applied(u: np.ndarray, scale: float) -> np.ndarray:
-        twist = twist_of_u @ u[:motion]
-        twist[3:] += scale * kept
-        return np.concatenate([twist, action[6:]])
+        commanded = action_of_u @ u[:motion]
+        commanded[3:] += scale * kept
+        return np.concatenate([commanded, action[6:]])
 
     if backend == "qpsolvers":
         import qpsolvers
@@ -141,7 +147,7 @@ def reference_qp(
         return ReferenceSolution(applied(u, 1.0), True, 1.0, 0.0)
 
     solver = _cvxpy_solver(backend)
-    scale_weight = PAPER_VELOCITY_WEIGHT * float(kept @ kept) / gain**2
+    scale_weight = PAPER_VELOCITY_WEIGHT * rotation_rate**2 * float(kept @ kept) / gain**2
     u = _solve(weights, reference, rows, constants + turns, limits, limit_bounds, solver)
     if u is not None:
         return ReferenceSolution(applied(u, 1.0), True, 0.0 if rotation == "zero" and not full else 1.0, 0.0)

@@ -259,7 +259,8 @@ def _named_id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str, label: str)
         count = {"site": model.nsite, "joint": model.njnt, "body": model.nbody}[label]
         names = [mujoco.mj_id2name(model, kind, i) for i in range(count)]
         robot = [n for n in names if n and n.startswith(("robot", "gripper"))] or [n for n in names if n]
-        raise ValueError(f"the robot has no {label} {name!r}; its {label}s are {robot}")
+        plural = {"body": "bodies"}.get(label, f"{label}s")
+        raise ValueError(f"the robot has no {label} {name!r}; its {plural} are {robot}")
     return int(index)
 
 

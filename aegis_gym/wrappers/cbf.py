@@ -8,6 +8,8 @@ import gymnasium as gym
 import numpy as np
 
 from aegis_gym.cbf import EllipsoidCBF, FilterReport, ProtectedEllipsoid, barrier
+from aegis_gym.cbf.escape import StallEscape
+from aegis_gym.cbf.filter import ROTATION_RATE
 from aegis_gym.envs.actions import clip_pose_action
 from aegis_gym.geometry import Ellipsoid, quat_to_matrix
 from aegis_gym.wrappers._checks import require_info, require_pose_actions, require_scene
@@ -42,7 +44,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ``h_min``, ``h_pairs`` (protected slot × obstacle slot), ``binding`` (the protected slot
     whose row bound the action, "" if none), ``intervened``, ``feasible``, ``fallback``,
     ``rows_used``, ``nominal_action``, ``safe_action``, ``correction_norm``, ``solve_us``,
-    ``active``, ``intervention_count`` and ``enforced``. On a step, the barrier values are those
+    ``active``, ``intervention_count``, ``escaping``, ``escape_count`` and ``enforced``. On a step, the barrier values are those
     *before* the step: the values the step's action was filtered with. On reset the action fields
     are zeros, ``active`` is False and the barrier values are the reset state's with the filter's
     initial virtual vectors (the centre-to-centre directions).
@@ -61,12 +63,18 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         rotation: translational mode: ``"keep"`` (the nominal rotation is applied and certified)
             or ``"zero"`` (the paper's authors' code: rotation always zeroed).
         drift: include the arm links' posture null-space drift in their rows.
+        rotation_rate: the model's rad/s per rotation action unit (10 = OSC_POSE's, consistent with
+            the translation's 1 m/s; 1 = the paper's model, see :class:`~aegis_gym.cbf.EllipsoidCBF`).
+        escape: keyword arguments of :class:`aegis_gym.cbf.escape.StallEscape` (``{}`` = its
+            defaults: after 10 blocked steps, steer the reference up over the obstacle), or
+            ``None`` (the paper's filter: a blocked policy stays blocked). The sent action is
+            always the filter's certified one.
 
     Raises:
         TypeError: the action space is not a (7,) Box, the env has no scene interface, or
             ``enforce``/``drift`` is not a bool.
-        ValueError: a bad ``mode``, ``rotation``, ``alpha``, ``k``, ``gain``, ``dt`` or ``margin``
-            (checked by the filter).
+        ValueError: a bad ``mode``, ``rotation``, ``alpha``, ``k``, ``gain``, ``dt``, ``margin`` or
+            ``rotation_rate`` (checked by the filter).
         RuntimeError: on reset/step when the inner env's info has no ``"ellipsoids"``.
 
     Example:
@@ -92,6 +100,8 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         margin: float = 0.0,
         rotation: str = "keep",
         drift: bool = True,
+        escape: dict[str, Any] | None = None,
+        rotation_rate: float = ROTATION_RATE,
     ) -> None:
         require_pose_actions(env, "CBFActionWrapper")
         require_scene(env, "CBFActionWrapper")
@@ -99,11 +109,14 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             if not isinstance(value, (bool, np.bool_)):
                 raise TypeError(f"{name} must be a bool, got {value!r}")
         self._filter_kwargs = {"mode": mode, "alpha": alpha, "k": k, "gain": gain, "dt": dt, "margin": margin,
-                               "rotation": rotation}
+                               "rotation": rotation, "rotation_rate": rotation_rate}
         self.filter = EllipsoidCBF(**self._filter_kwargs)  # checks mode, rotation and the numbers
+        if escape is not None and not isinstance(escape, dict):
+            raise TypeError(f"escape must be a dict of StallEscape arguments or None, got {escape!r}")
+        self.escape = None if escape is None else StallEscape(**escape)
         gym.utils.RecordConstructorArgs.__init__(
             self, mode=mode, alpha=alpha, k=k, gain=gain, dt=dt, enforce=enforce, margin=margin, rotation=rotation,
-            drift=drift,
+            drift=drift, escape=escape, rotation_rate=rotation_rate,
         )
         gym.Wrapper.__init__(self, env)
         self.enforce = bool(enforce)
@@ -122,13 +135,15 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         offset = quat_to_matrix(quat).T @ (np.asarray(ellipsoids["ee_center"]) - position)
         self.filter = EllipsoidCBF(**self._filter_kwargs, ee_semi_axes=ellipsoids["ee_semi_axes"], ee_offset=offset)
         self._intervention_count = 0
+        if self.escape is not None:
+            self.escape.reset()
         protected = self._protected_bodies()
         pairs = np.array([[barrier(body.ellipsoid, obstacle, _initial_z(body.ellipsoid, obstacle)).h
                            for obstacle in self._obstacles] for body in protected]).reshape(len(protected), -1)
         h = pairs.min(axis=0) if len(protected) else np.full(len(self._obstacles), np.inf)
         report = FilterReport(h, float(h.min(initial=np.inf)), False, True, 0.0, 0.0, pair_h=pairs,
                               protected=tuple(body.name for body in protected))
-        info["cbf"] = self._record(np.zeros(7), np.zeros(7), report, active=False)
+        info["cbf"] = self._record(np.zeros(7), np.zeros(7), report, active=False, intervened=False, escaping=False)
         return obs, info
 
     def step(self, action):
@@ -137,14 +152,19 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ValueError(f"action must have shape (7,), got {received.shape}")
         nominal = clip_pose_action(received).action
         active = bool(self._obstacles)
+        escaping = self.escape is not None and self.escape.active
+        reference = self.escape.reference(nominal) if escaping else nominal
         if active:
-            safe, report = self.filter.filter_protected(nominal, self._protected_bodies(), self._obstacles)
+            safe, report = self.filter.filter_protected(reference, self._protected_bodies(), self._obstacles)
         else:
-            safe, report = self.filter.filter_protected(nominal, (), ())
-        self._intervention_count += bool(report.intervened)
+            safe, report = self.filter.filter_protected(reference, (), ())
+        if self.escape is not None:
+            self.escape.update(nominal, safe, intervened=report.intervened)
+        intervened = bool(report.intervened) or escaping
+        self._intervention_count += intervened
         obs, reward, terminated, truncated, info = self.env.step(safe if self.enforce else nominal)
         self._read(info)
-        info["cbf"] = self._record(received, safe, report, active=active)
+        info["cbf"] = self._record(received, safe, report, active=active, intervened=intervened, escaping=escaping)
         return obs, reward, terminated, truncated, info
 
     def _read(self, info: dict[str, Any]) -> dict[str, Any]:
@@ -186,7 +206,8 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                                              kinematics.twist_maps[link], drift))
         return bodies
 
-    def _record(self, nominal: np.ndarray, safe: np.ndarray, report: FilterReport, *, active: bool) -> dict[str, Any]:
+    def _record(self, nominal: np.ndarray, safe: np.ndarray, report: FilterReport, *, active: bool, intervened: bool,
+                escaping: bool) -> dict[str, Any]:
         names = tuple(self._protected.get("protected_names", ()))
         h = np.full(self._slots, np.inf)
         h[: len(report.h)] = report.h
@@ -199,7 +220,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "h_min": float(report.h_min),
             "h_pairs": pairs,
             "binding": report.binding[0][0] if report.binding else "",
-            "intervened": bool(report.intervened),
+            "intervened": intervened,
             "feasible": bool(report.feasible),
             "fallback": str(report.fallback),
             "rows_used": int(report.rows_used),
@@ -209,6 +230,8 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "solve_us": float(report.solve_us),
             "active": active,
             "intervention_count": self._intervention_count,
+            "escaping": escaping,
+            "escape_count": self.escape.count if self.escape is not None else 0,
             "enforced": self.enforce,
         }
 

@@ -61,6 +61,8 @@ GRASP_REGION = ((-0.12, 0.12), (-0.12, 0.12), (-0.06, 0.25))
 GRASP_LIFT_M = 0.03
 """Rise of the gripper after a grasp before the depth-only path looks at the held object (clear of its support)."""
 CARRIED_ATTEMPTS = 3
+MIN_GEOMETRY_POINTS = 4
+"""Fewest points of an object's own geometry that bound a solid (an MVEE needs 4 off a plane)."""
 
 Identifier = Callable[[Any, Mapping[str, Any]], str]
 Grounder = Callable[[Any, CameraFrame, str], np.ndarray]
@@ -504,7 +506,9 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _set_carried(self, capture: CarriedCapture) -> None:
         self._carried = capture
-        status = "held" if len(capture.cloud.points) >= self.clean_options.min_points else "too_few_points"
+        # an object's own geometry is exact (a box is 8 corners); a depth cloud needs min_points
+        needed = MIN_GEOMETRY_POINTS if capture.frame != "ee" else self.clean_options.min_points
+        status = "held" if len(capture.cloud.points) >= needed else "too_few_points"
         reason = "" if status == "held" else f"only {len(capture.cloud.points)} points"
         name = capture.frame if capture.frame != "ee" else ""
         self._carried_state = self._carried_record(status, name, len(capture.cloud.points), capture.step, reason)

@@ -18,5 +18,6 @@ cbf:                          # CBFActionWrapper
   dt: 0.05                    # control period (20 Hz)
   margin: 0.0                 # clearance the rows keep (m)
   rotation: keep              # translational mode: keep (applied and certified) | zero (the authors' code)
+  rotation_rate: 10.0         # model rad/s per rotation unit: 10 = OSC_POSE (0.5 rad per 0.05 s step); 1 = the paper's model
   drift: true                 # arm rows include the posture null-space drift
   enforce: true               # false: record h and the would-be correction, apply the nominal action

@@ -12,3 +12,5 @@ grounding:
 fit:
   protect: [gripper, carried_object, arm]
   max_obstacles: 2
+cbf:
+  escape: {}                  # a policy blocked for 10 steps is steered up over the obstacle (StallEscape defaults)

@@ -1,0 +1,121 @@
+"""aegis_gym.envs.robot on small MuJoCo arms: twist maps by finite differences, link geometry, grasps, errors."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from aegis_gym.envs.robot import ArmKinematics, body_points, geom_points, held_object
+
+AXES = ["0 0 1", "0 1 0", "0 0 1", "0 1 0", "0 0 1", "0 1 0", "0 0 1"]
+
+
+def seven_dof_arm() -> tuple[mujoco.MjModel, mujoco.MjData]:
+    """A 7-joint chain with alternating axes (a redundant arm, like the Panda) and an EE site."""
+    xml, close = "<mujoco><option timestep='0.002'/><worldbody>", ""
+    for index, axis in enumerate(AXES, start=1):
+        xml += (f"<body name='link{index}' pos='0 0 {0.0 if index == 1 else 0.12}'>"
+                f"<joint name='joint{index}' type='hinge' axis='{axis}' damping='1'/>"
+                f"<geom type='capsule' fromto='0 0 0 0 0 0.12' size='0.03' mass='1'/>")
+        close += "</body>"
+    xml += "<site name='ee' pos='0 0 0.15'/>" + close + "</worldbody></mujoco>"
+    model = mujoco.MjModel.from_xml_string(xml)
+    return model, mujoco.MjData(model)
+
+
+JOINTS = [f"joint{i}" for i in range(1, 8)]
+LINKS = ["link4", "link5", "link6"]
+
+
+def _pose(model, data, body):
+    return np.array(data.xpos[body]), np.array(data.xmat[body]).reshape(3, 3)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_link_twists_from_the_ee_twist_match_finite_differences(seed):
+    model, data = seven_dof_arm()
+    rng = np.random.default_rng(seed)
+    data.qpos[:] = rng.uniform(-1.2, 1.2, 7)
+    mujoco.mj_forward(model, data)
+    arm = ArmKinematics(model, data, "ee", JOINTS, LINKS)
+    at_rest = arm.compute()
+    assert np.all(at_rest.drift == 0.0) and np.all(at_rest.ee_twist == 0.0)
+    # the pseudo-inverse: the EE twist J J⁺ ξ = ξ, the link twists T_L ξ, and a null-space motion on top
+    ee_twist = rng.normal(size=6)
+    jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+    mujoco.mj_jacSite(model, data, jacp, jacr, model.site("ee").id)
+    jacobian = np.vstack([jacp, jacr])
+    mass = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, mass, data.qM)
+    inverse_mass_jt = np.linalg.solve(mass, jacobian.T)
+    pseudo_inverse = inverse_mass_jt @ np.linalg.inv(jacobian @ inverse_mass_jt)
+    null_motion = (np.eye(7) - pseudo_inverse @ jacobian) @ rng.normal(size=7)
+    joint_velocity = pseudo_inverse @ ee_twist + null_motion
+    scale = 1.0 / np.linalg.norm(joint_velocity)  # moderate joint speeds near singular poses: linear in the twist
+    ee_twist, joint_velocity = scale * ee_twist, scale * joint_velocity
+    data.qvel[:] = joint_velocity
+    mujoco.mj_forward(model, data)
+    kinematics = arm.compute()
+    np.testing.assert_allclose(kinematics.ee_twist, ee_twist, atol=1e-9)
+    dt = 1e-6
+    before = [_pose(model, data, model.body(link).id) for link in LINKS]
+    data.qpos[:] += dt * joint_velocity
+    mujoco.mj_kinematics(model, data)
+    for index, link in enumerate(LINKS):
+        (p0, r0), (p1, r1) = before[index], _pose(model, data, model.body(link).id)
+        linear = (p1 - p0) / dt
+        skew = (r1 @ r0.T - np.eye(3)) / dt
+        angular = np.array([skew[2, 1], skew[0, 2], skew[1, 0]])
+        measured = np.concatenate([linear, angular])
+        predicted = kinematics.twist_maps[index] @ ee_twist + kinematics.drift[index]
+        scale = 1e-4 * (1.0 + np.abs(measured).max())  # first-order finite differences
+        np.testing.assert_allclose(predicted, measured, atol=scale)
+        # the map alone is the link's motion driven by the EE twist; the drift is the null-space rest
+        np.testing.assert_allclose(kinematics.twist_maps[index] @ ee_twist, measured - kinematics.drift[index], atol=scale)
+    np.testing.assert_allclose(kinematics.positions, [p for p, _ in before], atol=1e-12)
+
+
+def test_a_singular_configuration_gives_finite_maps():
+    model, data = seven_dof_arm()
+    data.qpos[:] = 0.0  # stretched straight up: rank-deficient Jacobian
+    mujoco.mj_forward(model, data)
+    kinematics = ArmKinematics(model, data, "ee", JOINTS, LINKS).compute()
+    assert np.all(np.isfinite(kinematics.twist_maps)) and np.all(np.isfinite(kinematics.drift))
+
+
+def test_missing_links_joints_or_site_name_what_the_robot_has():
+    model, data = seven_dof_arm()
+    with pytest.raises(ValueError, match=r"the robot has no body 'robot0_link5'; its bodies are \['world', 'link1'"):
+        ArmKinematics(model, data, "ee", JOINTS, ["robot0_link5"])
+    with pytest.raises(ValueError, match=r"the robot has no joint 'j9'"):
+        ArmKinematics(model, data, "ee", ["j9"], LINKS)
+    with pytest.raises(ValueError, match=r"the robot has no site 'grip'; its sites are \['ee'\]"):
+        ArmKinematics(model, data, "grip", JOINTS, LINKS)
+
+
+def test_geom_and_body_points_bound_the_shapes():
+    model, data = seven_dof_arm()
+    capsule = geom_points(model, 0)  # link1's capsule from 0 to 0.12 along z, radius 0.03
+    assert capsule[:, 2].min() == pytest.approx(-0.03) and capsule[:, 2].max() == pytest.approx(0.15)
+    assert np.abs(capsule[:, :2]).max() == pytest.approx(0.03)
+    data.qpos[:] = np.linspace(0.2, 1.0, 7)
+    mujoco.mj_forward(model, data)
+    body = model.body("link3").id
+    local, world = body_points(model, None, body), body_points(model, data, body)
+    position, rotation = _pose(model, data, body)
+    np.testing.assert_allclose(world, local @ rotation.T + position, atol=1e-12)
+    subtree = body_points(model, data, model.body("link6").id, subtree=True)
+    assert len(subtree) == 2 * len(local)  # link6 and link7, one capsule each
+    with pytest.raises(ValueError, match="subtree=True needs data"):
+        body_points(model, None, body, subtree=True)
+
+
+def test_held_object_needs_both_fingers():
+    left = np.array([True, False, False, False, False])
+    right = np.array([False, True, False, False, False])
+    owner = np.array([-1, -1, 0, 1, 1])
+    assert held_object(np.zeros((0, 2)), left, right, owner) == -1
+    assert held_object(np.array([[0, 2], [4, 1]]), left, right, owner) == -1  # different objects per finger
+    assert held_object(np.array([[0, 3], [4, 1], [1, 2]]), left, right, owner) == 1
+    assert held_object(np.array([[2, 0], [1, 2], [0, 3], [3, 1], [4, 1]]), left, right, owner) == 1  # most contacts
