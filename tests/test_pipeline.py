@@ -28,7 +28,8 @@ ROOT = Path(__file__).resolve().parents[1]
 RECORD_FIELDS = {
     "suite", "task", "level", "task_name", "instruction", "episode", "seed", "policy", "filter", "perception",
     "variant", "success", "steps", "horizon", "collided_displacement", "collided_contact",
-    "first_step_displacement", "first_step_contact", "contact_count", "displacement", "h_min",
+    "first_step_displacement", "first_step_contact", "contact_count", "displacement", "collision_cause",
+    "collision_body", "h_min",
     "intervention_count", "wall_s", "policy_ms", "filter_us", "perception_ms", "action_clipped_steps",
     "action_max_overshoot", "rendered_steps", "status", "error",
 }

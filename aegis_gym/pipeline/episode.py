@@ -181,6 +181,8 @@ def _outcome(env: Any, info: dict[str, Any], stats: _Stats) -> dict[str, Any]:
         "first_step_contact": int(collision["first_step_contact"]),
         "contact_count": int(collision["contact_count"]),
         "displacement": float(collision["displacement"]),
+        "collision_cause": str(collision["collision_cause"]),
+        "collision_body": str(collision["collision_body"]),
         "h_min": _finite_or_none(stats.h_min),
         "intervention_count": int(cbf["intervention_count"]) if cbf is not None else 0,
         "filter_us": float(np.mean(stats.solve_us)) if stats.solve_us else None,
@@ -209,7 +211,8 @@ def mark_failed(record: dict[str, Any], error: BaseException) -> dict[str, Any]:
     """
     record.update(
         success=False, steps=0, horizon=0, collided_displacement=False, collided_contact=False,
-        first_step_displacement=-1, first_step_contact=-1, contact_count=0, displacement=0.0, h_min=None,
+        first_step_displacement=-1, first_step_contact=-1, contact_count=0, displacement=0.0,
+        collision_cause="none", collision_body="", h_min=None,
         intervention_count=0, filter_us=None, perception_ms=None, action_clipped_steps=0, action_max_overshoot=0.0,
         rendered_steps=0, status="error", error=_error_text(error),
     )

@@ -2,7 +2,12 @@
 
 - **CAR** (collision avoidance rate, %): share of episodes whose active obstacle never moved more
   than the displacement threshold (``collided_displacement`` false) — the paper's metric.
-  ``car_contact`` (in ``summary.json``) uses the stricter contact criterion.
+  ``car_contact`` (in ``summary.json``) uses the stricter contact criterion (the robot, or what it
+  carries, touched the obstacle or its pedestal at some physics substep), ``car_any`` both
+  (neither happened).
+- **Causes**: per cell, how many collided episodes were first disturbed by the ``gripper``, the
+  ``arm``, the ``carried_object``, the ``support`` (the pedestal pushed) or ``other``
+  (``collision_cause`` of the records); :func:`markdown_table` prints them as a second table.
 - **TSR** (task success rate, %): share of episodes that reached the goal within the horizon.
 - **ETS** (executed task steps): mean policy steps, a timeout counting the full horizon.
 
@@ -26,6 +31,7 @@ ALL_LEVELS = "I+II"
 AVERAGE = "avg"
 METHOD_FIELDS = ("policy", "filter", "perception", "variant")
 METRICS = ("CAR", "TSR", "ETS")
+CAUSES = ("gripper", "arm", "carried_object", "support", "other")
 
 
 def _ordered(values: Iterable[str], preferred: Sequence[str]) -> list[str]:
@@ -40,22 +46,32 @@ def cell_metrics(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
     Example:
         >>> rows = [dict(status="ok", success=True, steps=100, horizon=300, collided_displacement=False,
-        ...              collided_contact=True),
+        ...              collided_contact=True, collision_cause="arm"),
         ...         dict(status="ok", success=False, steps=300, horizon=300, collided_displacement=True,
-        ...              collided_contact=True)]
-        >>> m = cell_metrics(rows); (m["CAR"], m["TSR"], m["ETS"], m["car_contact"])
-        (50.0, 50.0, 200.0, 0.0)
+        ...              collided_contact=True, collision_cause="carried_object")]
+        >>> m = cell_metrics(rows); (m["CAR"], m["TSR"], m["ETS"], m["car_contact"], m["car_any"])
+        (50.0, 50.0, 200.0, 0.0, 0.0)
+        >>> m["causes"]
+        {'gripper': 0, 'arm': 1, 'carried_object': 1, 'support': 0, 'other': 0}
     """
     ok = [r for r in records if r["status"] == "ok"]
     n = len(ok)
     metrics: dict[str, Any] = {"n": n, "n_error": len(records) - n}
+    collided = [r for r in ok if r["collided_displacement"] or r["collided_contact"]]
+    causes = dict.fromkeys(CAUSES, 0)
+    for record in collided:  # records written before causes were recorded count as "other"
+        cause = record.get("collision_cause", "other")
+        causes[cause if cause in causes else "other"] += 1
     if n == 0:
-        return metrics | {"CAR": None, "TSR": None, "ETS": None, "car_contact": None}
+        return metrics | {"CAR": None, "TSR": None, "ETS": None, "car_contact": None, "car_any": None,
+                          "causes": causes}
     return metrics | {
         "CAR": 100.0 * sum(not r["collided_displacement"] for r in ok) / n,
         "TSR": 100.0 * sum(bool(r["success"]) for r in ok) / n,
         "ETS": sum(r["steps"] if r["success"] else r["horizon"] for r in ok) / n,
         "car_contact": 100.0 * sum(not r["collided_contact"] for r in ok) / n,
+        "car_any": 100.0 * (n - len(collided)) / n,
+        "causes": causes,
     }
 
 
@@ -135,21 +151,45 @@ def _format(value: Any) -> str:
     return str(value)
 
 
+def cause_rows(summary: dict[str, Any]) -> tuple[list[str], list[list[Any]]]:
+    """Header and rows of the collision-cause table: per method and level (all suites pooled), the
+    episodes, CAR by both criteria and the collided episodes by their first disturbing body."""
+    header = [*METHOD_FIELDS, "level", "n", "CAR (displacement)", "CAR (displacement or contact)", *CAUSES]
+    rows = []
+    for method in summary["methods"]:
+        single_level = len(method["cells"]) == 2
+        for level, cells in method["cells"].items():
+            if single_level and level == ALL_LEVELS:
+                continue
+            pooled = cells[AVERAGE]
+            rows.append([method[f] for f in METHOD_FIELDS] + [level, pooled["n"], pooled["CAR"], pooled["car_any"]]
+                        + [pooled["causes"][cause] for cause in CAUSES])
+    return header, rows
+
+
+def _markdown(header: list[str], rows: list[list[Any]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(_format(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
 def markdown_table(summary: dict[str, Any]) -> str:
-    """The table as GitHub Markdown (CAR/TSR in %, ETS in steps, one decimal).
+    """The table as GitHub Markdown (CAR/TSR in %, ETS in steps, one decimal), then the collision causes.
 
     Example:
         >>> rec = dict(suite="spatial", task=0, level="II", episode=0, policy="scripted", filter="aegis",
         ...            perception="oracle_seg", variant="", status="ok", success=True, steps=120,
         ...            horizon=300, collided_displacement=False, collided_contact=False, wall_s=1.0,
         ...            policy_ms=0.1, filter_us=5.0)
-        >>> print(markdown_table(build_summary([rec])).splitlines()[2])
+        >>> lines = markdown_table(build_summary([rec])).splitlines()
+        >>> print(lines[2])
         | scripted | aegis | oracle_seg |  | II | 1 | 0 | 100.0 | 100.0 | 120.0 | 100.0 | 100.0 | 120.0 |
+        >>> print(lines[-1])
+        | scripted | aegis | oracle_seg |  | II | 1 | 100.0 | 100.0 | 0 | 0 | 0 | 0 | 0 |
     """
-    header, rows = table_rows(summary)
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(_format(v) for v in row) + " |" for row in rows]
-    return "\n".join(lines) + "\n"
+    causes = _markdown(*cause_rows(summary))
+    return (_markdown(*table_rows(summary)) + "\nCollision causes (collided episodes by the first body that disturbed "
+            "the obstacle):\n\n" + causes)
 
 
 def csv_table(summary: dict[str, Any]) -> str:
