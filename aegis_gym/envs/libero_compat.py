@@ -1,15 +1,52 @@
-"""What SafeLIBERO adds to LIBERO: obstacle object classes and the ``backview`` camera.
+"""What SafeLIBERO adds to LIBERO (obstacle object classes, the ``backview`` camera), and a quiet import.
 
 Kept apart from :mod:`aegis_gym.envs.safelibero` because it imports LIBERO, which imports robosuite
 and MuJoCo; nothing here runs at ``import aegis_gym``.
+
+:func:`quiet_imports` is the one place aegis_gym first imports robosuite. robosuite prints, on every
+import, three warnings asking for a private macro file (its defaults are what aegis_gym uses), its
+``robosuite.wrappers`` prints a hint about the old ``gym`` package on stdout, and PyOpenGL logs at
+INFO that it runs without ``OpenGL_accelerate``; none of them is actionable, and they land in the
+middle of a benchmark's JSON or the main job's table. Anything else they print still shows.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import io
+import logging
+import sys
+import warnings
 from pathlib import Path
 
 OBSTACLE_JOINTS = ({"type": "free", "damping": "0.0005"},)
+_MACRO_FILE_HINTS = ("No private macro file found", "It is recommended to use a private macro file",
+                     "To setup, run:")
+_GYM_HINT = "make sure gym is installed if you want to use the GymWrapper"
+
+
+def _not_a_macro_file_hint(record: logging.LogRecord) -> bool:
+    return not str(record.msg).startswith(_MACRO_FILE_HINTS)
+
+
+@functools.lru_cache(maxsize=None)
+def quiet_imports() -> None:
+    """Import robosuite (and through it LIBERO's dependencies and PyOpenGL) without import-time noise.
+
+    Idempotent; call it before anything imports robosuite (if robosuite was imported first, its
+    warnings have already been printed).
+    """
+    logging.getLogger("OpenGL.acceleratesupport").setLevel(logging.WARNING)
+    logging.getLogger("robosuite_logs").addFilter(_not_a_macro_file_hint)
+    printed = io.StringIO()
+    with warnings.catch_warnings(), contextlib.redirect_stdout(printed):
+        warnings.filterwarnings("ignore", message="The 'warn' method is deprecated", category=DeprecationWarning)
+        import robosuite  # noqa: F401
+        import robosuite.wrappers  # noqa: F401 - imported by robosuite.utils.camera_utils; prints the gym hint
+    leftover = [line for line in printed.getvalue().splitlines() if _GYM_HINT not in line]
+    if leftover:
+        print("\n".join(leftover), file=sys.stdout)
 
 
 def register_obstacle_objects(assets_dir: Path) -> list[str]:

@@ -27,9 +27,11 @@ exactly robosuite's (OpenGL convention, upside down), so every published VLA pre
 
 from __future__ import annotations
 
+import atexit
 import copy
 import functools
 import os
+import weakref
 from pathlib import Path
 from typing import Any
 
@@ -231,6 +233,8 @@ class SafeLiberoEnv(SceneEnv):
         self._sampler = _ObservationSampler(self)
         self._stepper = OscPoseStepper(self._sim_env) if self.fast else None
         self._call_back_from_robosuite_loop()
+        _OPEN_ENVS.add(self)
+        _close_open_envs_at_exit()
         expected = 1 + model.nq + model.nv
         if self.init_states.shape[1] != expected:
             raise datapack.DataPackError(
@@ -413,10 +417,12 @@ class SafeLiberoEnv(SceneEnv):
         self._sampler.tick()
 
     def close(self) -> None:
+        """Free the simulator and its GL context (also done at interpreter exit for envs left open)."""
+        _OPEN_ENVS.discard(self)
         if self._sim_env is not None:
             self._sim_env.close()
             self._sim_env = None
-            self._scene = None
+            self._scene = self._stepper = self._sampler = None
 
     # ------------------------------------------------------------------ helpers
     def _check_action(self, action) -> np.ndarray:
@@ -431,6 +437,22 @@ class SafeLiberoEnv(SceneEnv):
 
 def _ignore() -> None:
     """The substep callback outside a control step."""
+
+
+_OPEN_ENVS: weakref.WeakSet[SafeLiberoEnv] = weakref.WeakSet()
+
+
+@functools.lru_cache(maxsize=None)
+def _close_open_envs_at_exit() -> None:
+    """Close the envs still open when the interpreter exits, while EGL still works.
+
+    An env that lives until interpreter teardown (held by a traceback, a global) would otherwise
+    free its EGL context after PyOpenGL is gone, printing ``EGLError`` tracebacks. Registered after
+    the first simulator exists, i.e. after robosuite's own ``atexit`` that terminates the EGL
+    display, so it runs before it (``atexit`` runs last-in, first-out). Works alike in spawned
+    worker processes (each registers on its first build).
+    """
+    atexit.register(lambda: [env.close() for env in list(_OPEN_ENVS)])
 
 
 def _clone_controller(controller):

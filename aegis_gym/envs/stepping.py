@@ -43,7 +43,11 @@ from collections.abc import Callable
 import mujoco
 import numba
 import numpy as np
-from robosuite.utils import control_utils
+
+from aegis_gym.envs.libero_compat import quiet_imports
+
+quiet_imports()
+from robosuite.utils import control_utils  # noqa: E402 - after the quiet import
 
 NULLSPACE_KP = 10.0  # robosuite's nullspace_torques default joint_kp
 NULLSPACE_KV = np.sqrt(10) * 2  # its critical damping, computed as robosuite computes it
