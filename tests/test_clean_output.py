@@ -35,7 +35,9 @@ def test_a_run_prints_the_table_and_its_path_and_nothing_else(tmp_path, safety):
     assert_clean(out)
     lines = out.stdout.splitlines()
     assert lines[0].startswith("| policy | filter | perception | variant | level | n | errors |")
-    assert lines[-1] == f"table: {tmp_path / 'table.md'}" and len(lines) == 4
+    assert lines[-1] == f"table: {tmp_path / 'table.md'}"
+    table = (tmp_path / "table.md").read_text().splitlines()
+    assert lines[:-1] == table  # the table as written, then its path: nothing else
     assert out.stderr.splitlines()[0] == f"aegis_gym: 2 episodes selected, 0 already in {tmp_path}, 2 to run"
 
 
