@@ -18,7 +18,9 @@ step by step, interleaved with the env steps. Reported for each configuration:
 
 Configurations: ``state_only`` (default fast path, no cameras), ``reference_state_only``
 (``fast=False``: robosuite's loop), ``rgbd_2x128`` (agentview + wrist, RGB + depth 128², rendered
-every step).
+every step), ``rgbd_2x128_on_request_every_5`` (the same cameras with ``observation_images=
+"on_request"``, images requested for one step in five as a chunked VLA does: the median step is a
+physics-only step, ``step_ms_mean`` the average over the chunk).
 """
 
 from __future__ import annotations
@@ -38,10 +40,12 @@ from aegis_gym.envs.stepping import _measure, control_utils
 
 opspace_matrices = control_utils.opspace_matrices
 
-CONFIGS = {
-    "state_only": dict(cameras=()),
-    "reference_state_only": dict(cameras=(), fast=False),
-    "rgbd_2x128": dict(cameras=("agentview", "robot0_eye_in_hand"), camera_size=128, depth=True),
+RGBD_2X128 = dict(cameras=("agentview", "robot0_eye_in_hand"), camera_size=128, depth=True)
+CONFIGS = {  # name: (env kwargs, request images every n steps (on_request envs))
+    "state_only": (dict(cameras=()), None),
+    "reference_state_only": (dict(cameras=(), fast=False), None),
+    "rgbd_2x128": (RGBD_2X128, None),
+    "rgbd_2x128_on_request_every_5": (dict(RGBD_2X128, observation_images="on_request"), 5),
 }
 STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 STEP_RATIO_TARGET, RESET_RATIO_TARGET = 1.5, 30.0
@@ -66,9 +70,10 @@ class RawPhysics:
         return time.perf_counter() - start
 
 
-def measure(scenario: dict, kwargs: dict, actions: np.ndarray, resets: int) -> dict:
+def measure(scenario: dict, kwargs: dict, request_every: int | None, actions: np.ndarray, resets: int) -> dict:
     start = time.perf_counter()
-    env = gym.make(aegis_gym.SAFELIBERO_ID, **scenario, **kwargs)
+    env = gym.make(aegis_gym.SAFELIBERO_ID, **scenario, **kwargs,
+                   **({} if kwargs.get("fast") is False else {"post_wait_cache": "memory"}))  # cold, then cached
     base = env.unwrapped
     base.scene  # build
     build_s = time.perf_counter() - start
@@ -83,14 +88,17 @@ def measure(scenario: dict, kwargs: dict, actions: np.ndarray, resets: int) -> d
             times.append(time.perf_counter() - start)
     cold_physics, cached_physics = reset_physics_s[:resets], reset_physics_s[resets:]
     step_s, physics_s = [], []
-    for action in actions:
+    for index, action in enumerate(actions):
         physics_s.append(raw.time_step())
         start = time.perf_counter()
+        if request_every and index % request_every == 0:
+            base.request_images()
         env.step(action)
         step_s.append(time.perf_counter() - start)
     out = {
         "build_s": round(build_s, 2),
         "step_ms": round(1e3 * statistics.median(step_s), 2),
+        "step_ms_mean": round(1e3 * statistics.fmean(step_s), 2),
         "physics_ms": round(1e3 * statistics.median(physics_s), 2),
         "step_ratio_vs_physics": round(float(np.median(np.divide(step_s, physics_s))), 3),
         "reset_ms": round(1e3 * statistics.median(reset_s), 1),
@@ -141,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     scenario = dict(suite=args.suite, task=args.task, level=args.level)
     actions = np.random.default_rng(0).uniform(-0.3, 0.3, size=(args.steps, 7))
-    results = {name: measure(scenario, kwargs, actions, args.resets) for name, kwargs in CONFIGS.items()}
+    results = {name: measure(scenario, kwargs, every, actions, args.resets) for name, (kwargs, every) in CONFIGS.items()}
     fast, reference = results["state_only"], results["reference_state_only"]
     out = {
         "scenario": scenario, "steps": args.steps, "resets": args.resets,

@@ -49,6 +49,18 @@ def test_disk_entries_round_trip_and_a_broken_file_is_a_miss(tmp_path):
     assert memory.get("k") is entry and memory.directory is None
 
 
+def test_cache_settings(tmp_path, monkeypatch):
+    monkeypatch.setenv(reset_cache.CACHE_DIR_VAR, str(tmp_path / "shared"))
+    assert reset_cache.make_cache(True).directory == tmp_path / "shared"
+    monkeypatch.delenv(reset_cache.CACHE_DIR_VAR)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert reset_cache.make_cache(True).directory == tmp_path / "xdg" / "aegis_gym" / "post_wait"
+    assert reset_cache.make_cache(tmp_path).directory == tmp_path
+    assert reset_cache.make_cache("memory").directory is None and reset_cache.make_cache(False) is None
+    with pytest.raises(ValueError, match="post_wait_cache must be True, False, 'memory' or a directory, got 3"):
+        reset_cache.make_cache(3)
+
+
 def test_model_digest_sees_physics_changes():
     import mujoco
 
@@ -88,7 +100,7 @@ def _assert_identical(first, second):
 @pytest.mark.ci
 def test_fast_resets_and_cached_waits_equal_robosuite_resets(tmp_path):
     reference = _env(fast=False)
-    fast = _env(cache_dir=tmp_path)
+    fast = _env(post_wait_cache=tmp_path)
     try:
         expected, _ = _rollout(reference, [7])
         waits = []
@@ -105,7 +117,7 @@ def test_fast_resets_and_cached_waits_equal_robosuite_resets(tmp_path):
         reference.close()
         fast.close()
     # another env (another process alike) finds the states on disk
-    other = _env(cache_dir=tmp_path)
+    other = _env(post_wait_cache=tmp_path)
     try:
         other.unwrapped.scene  # build
         other.unwrapped._run_wait_steps = lambda: pytest.fail("the wait ran despite a cached post-wait state")

@@ -5,9 +5,9 @@ Every SafeLIBERO episode starts by loading an init-state row and running 20 cont
 only on the model, the row, the number of wait steps and the code that steps (robosuite's control
 law as replicated in :mod:`aegis_gym.envs.stepping`), so :class:`PostWaitCache` keeps it:
 
-- in memory for the env's lifetime, and optionally in a directory (the env's ``cache_dir`` or
-  ``$AEGIS_GYM_CACHE_DIR``; one ``.npz`` per entry, written atomically, so parallel workers and later
-  runs share it);
+- in memory for the env's lifetime and, by default, in a directory (:func:`default_directory`: the
+  env's ``post_wait_cache`` path, ``$AEGIS_GYM_CACHE_DIR`` or ``$XDG_CACHE_HOME/aegis_gym/post_wait``;
+  one small ``.npz`` per episode, written atomically, so parallel workers and later runs share it);
 - under a key (:func:`post_wait_key`) made of everything the result depends on: the scenario and
   episode, the init row's bytes, the wait-step count, a digest of the compiled model
   (:func:`model_digest`: masses, geometry, joints, actuators, options, fixture placement), the
@@ -37,7 +37,7 @@ import numpy as np
 
 FORMAT_VERSION = 1
 CACHE_DIR_VAR = "AEGIS_GYM_CACHE_DIR"
-"""Environment variable naming a directory for post-wait states when an env is given no ``cache_dir``."""
+"""Environment variable naming the directory for post-wait states (overrides the XDG default)."""
 _MODEL_FIELDS = (
     "body_pos", "body_quat", "body_ipos", "body_iquat", "body_mass", "body_inertia", "jnt_type", "jnt_range",
     "jnt_stiffness", "dof_damping", "dof_armature", "dof_frictionloss", "geom_type", "geom_size", "geom_pos",
@@ -97,6 +97,35 @@ def post_wait_key(*, scenario: tuple, episode: int, init_row: np.ndarray, wait_s
         "model": model, "code": code, "versions": _versions(),
     }
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
+
+
+def default_directory() -> Path:
+    """``$AEGIS_GYM_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/aegis_gym/post_wait`` (``~/.cache/…``)."""
+    if os.environ.get(CACHE_DIR_VAR):
+        return Path(os.environ[CACHE_DIR_VAR]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(Path.home(), ".cache")
+    return Path(base) / "aegis_gym" / "post_wait"
+
+
+def make_cache(setting: bool | str | os.PathLike) -> PostWaitCache | None:
+    """The cache an env's ``post_wait_cache`` argument asks for.
+
+    ``True``: memory + :func:`default_directory`; a path: memory + that directory; ``"memory"``:
+    memory only; ``False``: none.
+
+    Example:
+        >>> make_cache("memory").directory is None, make_cache(False)
+        (True, None)
+    """
+    if setting is False:
+        return None
+    if setting is True:
+        return PostWaitCache(default_directory())
+    if setting == "memory":
+        return PostWaitCache()
+    if isinstance(setting, (str, os.PathLike)) and str(setting):
+        return PostWaitCache(setting)
+    raise ValueError(f"post_wait_cache must be True, False, 'memory' or a directory, got {setting!r}")
 
 
 @functools.lru_cache(maxsize=1)

@@ -105,10 +105,11 @@ class SafeLiberoEnv(SceneEnv):
         render_mode: ``None`` or ``"rgb_array"`` (upright agent view, ``scene_camera_size``).
         fast: step robosuite's control law on MuJoCo directly (default; identical results) instead
             of through robosuite's ``env.step`` (``False``: the reference, about 4× slower).
-        post_wait_cache: (fast path) reuse the state after an episode's wait steps when the same
-            episode is reset again, instead of running the wait (:mod:`aegis_gym.envs.reset_cache`).
-        cache_dir: also keep those states in this directory, shared by every env and process that
-            uses it; ``None`` = ``$AEGIS_GYM_CACHE_DIR`` if set, else in memory only.
+        post_wait_cache: (fast path) where the states after each episode's wait steps are kept, so
+            that a later reset of the same episode restores one instead of running the wait
+            (:mod:`aegis_gym.envs.reset_cache`): ``True`` = on disk in the default cache directory
+            (``$AEGIS_GYM_CACHE_DIR``, else ``$XDG_CACHE_HOME/aegis_gym/post_wait``), shared by every
+            env, worker and run; a directory; ``"memory"`` = this env only; ``False`` = always wait.
         observation_images: ``"every_step"`` (default) or ``"on_request"``: render the cameras only for
             the step after :meth:`request_images` (other steps: zero images; see :mod:`aegis_gym.envs.base`).
 
@@ -138,8 +139,7 @@ class SafeLiberoEnv(SceneEnv):
         data_root: str | os.PathLike | None = None,
         render_mode: str | None = None,
         fast: bool = True,
-        post_wait_cache: bool = True,
-        cache_dir: str | os.PathLike | None = None,
+        post_wait_cache: bool | str | os.PathLike = True,
         observation_images: str = "every_step",
     ) -> None:
         datapack.validate_scenario_args(suite, task, level)
@@ -166,8 +166,7 @@ class SafeLiberoEnv(SceneEnv):
         self.wait_steps = int(wait_steps) if wait_steps is not None else int(self.benchmark["episode"]["wait_steps"])
         self.render_mode = render_mode
         self.fast = bool(fast)
-        cache_dir = cache_dir if cache_dir is not None else os.environ.get(reset_cache.CACHE_DIR_VAR) or None
-        self._post_wait = reset_cache.PostWaitCache(cache_dir) if post_wait_cache and self.fast else None
+        self._post_wait = reset_cache.make_cache(post_wait_cache) if self.fast else None
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(7,), dtype=np.float32)
         self.observation_space = self._make_observation_space()
