@@ -12,7 +12,8 @@ OSC_POSE): the position moves by ``speed / control_freq · a[0:3]`` (``speed`` =
 robosuite's measured OSC_POSE response: 12 mm per step at ``a = 1``), clipped to the reach box; the
 orientation turns by the world-frame axis-angle ``angular_speed / control_freq · a[3:6]``
 (pre-multiplied, as OSC_POSE deltas are in the base frame); ``a[6] > 0`` closes the gripper.
-Nothing is filtered: an action outside [-1, 1] is an error, as in SafeLIBERO.
+Actions are clipped to [-1, 1] as in SafeLIBERO (robosuite's controller clips them;
+``aegis_gym.envs.actions.clip_pose_action``); a wrong shape or a non-finite entry raises ``ValueError``.
 
 Contacts are a real ellipsoid–ellipsoid overlap test (Perram–Wertheim contact function, see
 :func:`aegis_gym.geometry.contact_function`) between the end-effector ellipsoid and every obstacle, after each
