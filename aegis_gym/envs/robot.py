@@ -21,7 +21,10 @@ body origin and angular velocity, world frame) then moves with
     [v_L; ω_L] = T_L ξ + d_L,   T_L = J_L J⁺,   d_L = J_L N q̇.
 
 Given the measured q̇ and ξ = J q̇, this is exact (J_L q̇); as a model of how the *command* moves
-the link it is exact up to how the posture null-space motion d_L evolves.
+the link it is exact up to how the posture null-space motion d_L evolves. A joint within
+``LIMIT_MARGIN`` of its range's end is treated as locked (its column leaves J, J_L and M): a
+stretched Panda's elbow (joint 4 at its −0.07 rad limit when reaching far) cannot straighten
+further, and a map that counts on it predicts forearm motions the arm never makes.
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ import numpy as np
 
 __all__ = ["ArmKinematics", "LinkKinematics", "body_points", "geom_points", "held_object"]
 
+LIMIT_MARGIN = 0.01
+"""rad: a joint this close to a limit counts as locked there (its column leaves the twist maps)."""
 _ROUND_SAMPLES = 12
 """Points per circle used to bound round primitives (spheres, capsules, cylinders, ellipsoids)."""
 
@@ -199,6 +204,11 @@ class ArmKinematics:
         self.site = _named_id(model, mujoco.mjtObj.mjOBJ_SITE, ee_site, "site")
         joints = [_named_id(model, mujoco.mjtObj.mjOBJ_JOINT, name, "joint") for name in arm_joints]
         self.dofs = np.array([int(model.jnt_dofadr[joint]) for joint in joints], dtype=np.int64)
+        self._qpos = np.array([int(model.jnt_qposadr[joint]) for joint in joints], dtype=np.int64)
+        limited = np.asarray(model.jnt_limited, dtype=bool)[joints]
+        ranges = np.asarray(model.jnt_range, dtype=np.float64)[joints]
+        self._lower = np.where(limited, ranges[:, 0], -np.inf)
+        self._upper = np.where(limited, ranges[:, 1], np.inf)
         self.names = tuple(links)
         self.bodies = [_named_id(model, mujoco.mjtObj.mjOBJ_BODY, name, "body") for name in self.names]
         self._jacp = np.zeros((3, model.nv))
@@ -224,15 +234,22 @@ class ArmKinematics:
         jacobian = self._jacobian(None)
         mujoco.mj_fullM(self.model, self._full_mass, self.data.qM)
         mass = self._full_mass[self._mass_rows, self._mass_cols]
-        inverse_mass_jt = np.linalg.solve(mass, jacobian.T)  # M⁻¹Jᵀ, (n, 6)
-        operational = jacobian @ inverse_mass_jt  # J M⁻¹ Jᵀ (6, 6), symmetric
         count = len(self.bodies)
         link_jacobians = np.empty((count, 6, len(self.dofs)))
         for row, body in enumerate(self.bodies):
             link_jacobians[row] = self._jacobian(body)
+        # A joint at its limit does not move on (the elbow of a stretched Panda): the map uses the others.
+        position = np.asarray(self.data.qpos, dtype=np.float64)[self._qpos]
+        free = (position > self._lower + LIMIT_MARGIN) & (position < self._upper - LIMIT_MARGIN)
+        if not free.all():
+            mass, used_jacobian, used_links = mass[np.ix_(free, free)], jacobian[:, free], link_jacobians[:, :, free]
+        else:
+            used_jacobian, used_links = jacobian, link_jacobians
+        inverse_mass_jt = np.linalg.solve(mass, used_jacobian.T)  # M⁻¹Jᵀ, (n, 6)
+        operational = used_jacobian @ inverse_mass_jt  # J M⁻¹ Jᵀ (6, 6), symmetric
         # T_L = J_L M⁻¹Jᵀ (J M⁻¹ Jᵀ)⁺ for all links at once; the pseudo-inverse (as OSC_POSE uses) keeps
         # singular configurations (and arms with fewer than 6 joints) finite.
-        twist_maps = link_jacobians @ inverse_mass_jt @ _symmetric_pinv(operational)
+        twist_maps = used_links @ inverse_mass_jt @ _symmetric_pinv(operational)
         joint_velocity = np.asarray(self.data.qvel, dtype=np.float64)[self.dofs]
         ee_twist = jacobian @ joint_velocity
         positions, rotations = self.poses()
