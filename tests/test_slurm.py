@@ -46,10 +46,11 @@ def _free_port() -> int:
         return probe.getsockname()[1]
 
 
-def _meminfo_mb() -> int:
+def _node_memory_mb() -> int:
+    """90 % of MemTotal: a node configured with more memory than slurmd finds is drained."""
     for line in Path("/proc/meminfo").read_text().splitlines():
         if line.startswith("MemTotal:"):
-            return int(line.split()[1]) // 1024
+            return int(0.9 * int(line.split()[1]) / 1024)
     raise RuntimeError("no MemTotal in /proc/meminfo")
 
 
@@ -82,7 +83,7 @@ SchedulerType=sched/backfill
 MpiDefault=none
 ReturnToService=2
 KillWait=5
-NodeName={host} NodeAddr=127.0.0.1 CPUs={os.cpu_count()} RealMemory={_meminfo_mb()} State=UNKNOWN
+NodeName={host} NodeAddr=127.0.0.1 CPUs={os.cpu_count()} RealMemory={_node_memory_mb()} State=UNKNOWN
 PartitionName=debug Nodes={host} Default=YES MaxTime=INFINITE State=UP
 """)
     return conf
