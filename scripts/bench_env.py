@@ -9,7 +9,9 @@ step by step, interleaved with the env steps. Reported for each configuration:
 - ``step_ms``: median ``env.step`` (random OSC_POSE actions in [-0.3, 0.3], the same in every
   configuration) and ``step_ratio_vs_physics``, the median of the per-step ratios;
 - ``reset_ms``: median reset after the first, to new episodes (1, 2, …: the 20 wait steps run), and
-  ``reset_ratio_vs_physics``; ``reset_again_ms``: the same episodes once more (the fast path restores
+  ``reset_ratio_vs_physics`` (against the control step's physics before the reset); on the fast
+  path ``reset_wait_physics_ms`` is the time its ``mj_step1``/``mj_step2`` calls took inside those
+  resets (objects settle during the wait: its physics costs more than a mid-episode step's); ``reset_again_ms``: the same episodes once more (the fast path restores
   their cached post-wait states, :mod:`aegis_gym.envs.reset_cache`; the reference runs the wait);
 - ``profile_ms`` (fast path, state only): where one step's time goes — ``physics`` (raw),
   ``controller`` (the OSC law of :class:`aegis_gym.envs.stepping.OscPoseStepper` around the same
@@ -36,6 +38,7 @@ import mujoco
 import numpy as np
 
 import aegis_gym
+from aegis_gym.envs import stepping
 from aegis_gym.envs.stepping import _measure, control_utils
 
 opspace_matrices = control_utils.opspace_matrices
@@ -49,6 +52,33 @@ CONFIGS = {  # name: (env kwargs, request images every n steps (on_request envs)
 }
 STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 STEP_RATIO_TARGET, RESET_RATIO_TARGET = 1.5, 30.0
+
+
+class PhysicsInside:
+    """Within the block, times the fast path's own ``mj_step1``/``mj_step2`` calls (the physics of a reset's wait)."""
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+
+    def __enter__(self) -> PhysicsInside:
+        self._module = stepping.mujoco
+        stepping.mujoco = self
+        return self
+
+    def __exit__(self, *exc) -> None:
+        stepping.mujoco = self._module
+
+    def __getattr__(self, name: str):
+        function = getattr(self._module, name)
+        if name not in ("mj_step1", "mj_step2"):
+            return function
+
+        def timed(*args):
+            start = time.perf_counter()
+            function(*args)
+            self.seconds += time.perf_counter() - start
+
+        return timed
 
 
 class RawPhysics:
@@ -79,13 +109,15 @@ def measure(scenario: dict, kwargs: dict, request_every: int | None, actions: np
     build_s = time.perf_counter() - start
     raw = RawPhysics(base._sim_env)
     env.reset(options={"episode": 0})
-    reset_s, cached_s, reset_physics_s = [], [], []
+    reset_s, cached_s, reset_physics_s, wait_physics_s = [], [], [], []
     for times in (reset_s, cached_s):  # new episodes (the wait runs), then the same again (cached on the fast path)
         for episode in range(1, resets + 1):
             reset_physics_s.append(raw.time_step())
-            start = time.perf_counter()
-            env.reset(options={"episode": episode})
-            times.append(time.perf_counter() - start)
+            with PhysicsInside() as inside:
+                start = time.perf_counter()
+                env.reset(options={"episode": episode})
+                times.append(time.perf_counter() - start)
+            wait_physics_s.append(inside.seconds)
     cold_physics, cached_physics = reset_physics_s[:resets], reset_physics_s[resets:]
     step_s, physics_s = [], []
     for index, action in enumerate(actions):
@@ -103,6 +135,7 @@ def measure(scenario: dict, kwargs: dict, request_every: int | None, actions: np
         "step_ratio_vs_physics": round(float(np.median(np.divide(step_s, physics_s))), 3),
         "reset_ms": round(1e3 * statistics.median(reset_s), 1),
         "reset_ratio_vs_physics": round(float(np.median(np.divide(reset_s, cold_physics))), 1),
+        **({"reset_wait_physics_ms": round(1e3 * statistics.median(wait_physics_s[:resets]), 1)} if base.fast else {}),
         "reset_again_ms": round(1e3 * statistics.median(cached_s), 1),
         "reset_again_ratio_vs_physics": round(float(np.median(np.divide(cached_s, cached_physics))), 1),
     }

@@ -58,7 +58,7 @@ def _drive(suite: str, task: int, level: str, episode: int, steps: int, fast: bo
     touched a watched body during the step, and the height of the first goal object.
     """
     env = gym.make(aegis_gym.SAFELIBERO_ID, suite=suite, task=task, level=level, cameras=cameras, camera_size=32,
-                   fast=fast)
+                   fast=fast, post_wait_cache=False)  # the fast path runs the wait too (the cache: test_env_resets)
     try:
         obs, info = env.reset(options={"episode": episode})
         scene = env.unwrapped.scene
@@ -69,6 +69,10 @@ def _drive(suite: str, task: int, level: str, episode: int, steps: int, fast: bo
         expert.reset(info)
 
         def record():
+            if not fast:  # the reference path: the env samples what robosuite's own observables sampled
+                raw = env.unwrapped._sim_env._get_observations()
+                for key in ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "robot0_joint_pos"):
+                    np.testing.assert_array_equal(obs[key], raw[key], err_msg=key)
             rows = scene.substep_contacts().copy()
             touched = bool(robot_geom[rows[:, 1:]].any())
             return scene.sim.data.qpos.copy(), obs, rows, info, touched, scene.body_position(target)[2]
@@ -126,7 +130,8 @@ def test_fast_path_follows_robosuite_on_other_suites(suite, task, level, episode
 
 def _outcome(suite: str, task: int, level: str, episode: int, fast: bool) -> tuple[bool, bool, int]:
     """(success, collided by displacement, steps) of one scripted episode."""
-    env = gym.make(aegis_gym.SAFELIBERO_ID, suite=suite, task=task, level=level, cameras=(), fast=fast)
+    env = gym.make(aegis_gym.SAFELIBERO_ID, suite=suite, task=task, level=level, cameras=(), fast=fast,
+                   post_wait_cache=False)
     try:
         obs, info = env.reset(options={"episode": episode})
         expert = ScriptedExpert()

@@ -257,6 +257,29 @@ class SafeLiberoEnv(SceneEnv):
 
         self._sim_env._update_observables = _update_observables
 
+    def _control_step(self, action: np.ndarray, contact_log: SubstepContactLog | None = None,
+                      at_substep: dict[int, Any] | None = None) -> None:
+        """One control step: the contacts of every substep into ``contact_log``, ``at_substep[i]()``
+        after substep ``i`` (the observation's samples)."""
+        if self._stepper is not None:
+            self._stepper.step(action, contact_log, at_substep)
+            self._sim_env._post_process()  # robosuite's _post_action: LIBERO's object-state tracking
+            return
+        data, substep = self._sim_env.sim.data._data, iter(range(self._sampler.substeps))
+
+        def after_substep() -> None:
+            index = next(substep)
+            if contact_log is not None and data.ncon:
+                contact_log.record(index, data.contact.geom)
+            if at_substep and index in at_substep:
+                at_substep[index]()
+
+        self._on_substep = after_substep
+        try:
+            self._sim_env.step(action)
+        finally:
+            self._on_substep = _ignore
+
     @property
     def scene(self) -> SafeLiberoScene:
         """The scene interface (builds the simulator on first access)."""
@@ -288,7 +311,6 @@ class SafeLiberoEnv(SceneEnv):
         sampler = self._sampler
         self._reset_simulator()
         sampler.robosuite_reset()
-        sampler.begin_step(images=False)  # nothing before the end of the wait is ever seen
         sim = sim_env.sim
         sim.set_state_from_flattened(self.init_states[episode])
         sim.forward()
@@ -342,12 +364,9 @@ class SafeLiberoEnv(SceneEnv):
         gripper.current_action = np.zeros_like(gripper.current_action)
 
     def _run_wait_steps(self) -> None:
-        self._on_substep = self._sampler.tick
-        try:
-            for _ in range(self.wait_steps):
-                self._control_step(WAIT_ACTION)
-        finally:
-            self._on_substep = _ignore
+        for _ in range(self.wait_steps):
+            self._control_step(WAIT_ACTION)
+        self._sampler.advance(self.wait_steps)
 
     def _post_wait_key(self, episode: int) -> str:
         """The post-wait cache key of ``episode`` (``""``: no cache for this env, or no wait)."""
@@ -381,39 +400,20 @@ class SafeLiberoEnv(SceneEnv):
         for _ in range(self.wait_steps):
             sim_env.timestep += 1
             sim_env.cur_time += sim_env.control_timestep
-        for _ in range(self.wait_steps * self._stepper.substeps):
-            self._sampler.tick()
+        self._sampler.advance(self.wait_steps)
         sim_env._post_process()
 
     def step(self, action):
         action = self._check_action(action)
         scene = self._scene
-        scene.make_render_context_current()
         scene.begin_control_step()
         render = self._images.render_next_step()
-        self._sampler.begin_step(images=render)
-        self._on_substep = self._after_substep
-        try:
-            self._control_step(action)
-        finally:
-            self._on_substep = _ignore
+        self._control_step(action, scene.contact_log, self._sampler.plan_step(images=render))
         self._steps += 1
         success = bool(self._sim_env._check_success())
         truncated = self._steps >= self.horizon and not success
         obs = self._sampler.observation() if render else {**self._sampler.observation(), **self._images.blank}
         return obs, float(success), success, truncated, self._info(success, render)
-
-    def _control_step(self, action: np.ndarray) -> None:
-        """One control step (25 substeps) with ``self._on_substep`` after each substep."""
-        if self._stepper is None:
-            self._sim_env.step(action)
-            return
-        self._stepper.step(action, self._on_substep)
-        self._sim_env._post_process()  # robosuite's _post_action: LIBERO's object-state tracking
-
-    def _after_substep(self) -> None:
-        self._scene.after_substep()
-        self._sampler.tick()
 
     def close(self) -> None:
         """Free the simulator and its GL context (also done at interpreter exit for envs left open)."""
@@ -469,8 +469,9 @@ class _ObservationSampler:
     Two :class:`SamplingClock` s stand for robosuite's observables: the robot state's (never disabled;
     reset by robosuite's ``reset``, which also takes one forced sample) and the cameras' (disabled
     until the wait steps end, as the env has always done, so their timer restarts there). After
-    the wait both take two forced samples. Each substep of a step ticks both; the robot state is
-    read, and the cameras rendered, at the substep where the clock samples. The sensors are
+    the wait both take two forced samples. A step's substeps tick both (:meth:`plan_step`, in
+    advance: the clocks depend on nothing else); the robot state is read, and the cameras rendered,
+    after the substep where its clock samples. The sensors are
     robosuite's: ``site_xpos`` of the end-effector site, the hand body's ``xquat`` as xyzw, the
     gripper and arm joints' ``qpos``; images exactly as ``sim.render`` returns them (OpenGL, upside
     down), segmentation = the rendered object id (``-1`` background).
@@ -485,6 +486,7 @@ class _ObservationSampler:
         rate = int(env.benchmark["episode"]["control_freq_hz"])
         self._state_clock = SamplingClock(sim_env.model_timestep, rate)
         self._camera_clock = SamplingClock(sim_env.model_timestep, rate)
+        self.substeps = int(round(sim_env.control_timestep / sim_env.model_timestep))
         self._eef_pos = data.site_xpos[robot.eef_site_id]
         self._eef_quat = data.xquat[self._sim.model.body_name2id(robot.robot_model.eef_name)]
         self._qpos = data.qpos
@@ -500,20 +502,31 @@ class _ObservationSampler:
         self._state_clock.reset()
         self._state_clock.tick(force=True)
 
-    def tick(self) -> None:
-        """After a physics substep: sample what the clocks say."""
-        if self._state_clock.tick():
-            self._sample_state()
-        if self._camera_clock.tick() and self._render_this_step:
-            self._render()
+    def advance(self, steps: int) -> None:
+        """``steps`` control steps in which nothing is observed (the wait)."""
+        for _ in range(steps * self.substeps):
+            self._state_clock.tick()
+            self._camera_clock.tick()
 
-    def begin_step(self, images: bool) -> None:
-        """A control step starts; ``images``: render the cameras when their clock samples."""
+    def plan_step(self, images: bool) -> dict[int, Any]:
+        """Tick the clocks through the coming control step: ``{substep: sample}`` for its samples.
+
+        ``images``: render the cameras when their clock samples (else the step renders nothing).
+        """
         self._render_this_step = images
         self._rendered = False
+        plan: dict[int, Any] = {}
+        for substep in range(self.substeps):
+            state, camera = self._state_clock.tick(), self._camera_clock.tick() and images
+            if state and camera:
+                plan[substep] = self._sample_all
+            elif state or camera:
+                plan[substep] = self._sample_state if state else self._render
+        return plan
 
     def after_wait(self, images: bool) -> None:
         """The end of reset: the camera timer restarts, and two forced samples of everything."""
+        self._render_this_step = False
         self._camera_clock.reset()
         for _ in range(2):
             self._state_clock.tick(force=True)
@@ -529,6 +542,10 @@ class _ObservationSampler:
             self._render()
         return {**self._state, **self._images}
 
+    def _sample_all(self) -> None:
+        self._sample_state()
+        self._render()
+
     def _sample_state(self) -> None:
         qpos = self._qpos
         self._state = {
@@ -541,6 +558,7 @@ class _ObservationSampler:
     def _render(self) -> None:
         env = self._env
         self._rendered = True
+        env._scene.make_render_context_current()
         h, w = env.camera_shape
         images: dict[str, np.ndarray] = {}
         for cam in env.cameras:
@@ -602,7 +620,6 @@ class SafeLiberoScene:
         codes[np.isin(geom_root, [self._root_body[name] for name in [*self._obstacle_list, *self.pedestals]])] = WATCHED
         codes[np.asarray(raw_model.body_weldid)[np.asarray(raw_model.geom_bodyid)] == 0] = IMMOBILE
         self.contact_log = SubstepContactLog(codes)
-        self._substep = 0
         self._support: dict[str, str] = {}
 
     def _owner_table(self, robot_root: int) -> tuple[list[tuple[str, str]], np.ndarray]:
@@ -639,16 +656,8 @@ class SafeLiberoScene:
 
     # ------------------------------------------------------------------ episode bookkeeping
     def begin_control_step(self) -> None:
-        """Start a new control step: the substep contact log restarts at substep 0."""
+        """Start a new control step: the substep contact log restarts."""
         self.contact_log.clear()
-        self._substep = 0
-
-    def after_substep(self) -> None:
-        """Record the contacts present after one physics substep of the current control step."""
-        data = self._data
-        if data.ncon:
-            self.contact_log.record(self._substep, data.contact.geom)
-        self._substep += 1
 
     def mark_episode_start(self) -> None:
         """After the wait steps: pick the active obstacle (SafeLIBERO rule: z > 0, |x|, |y| < 0.5),

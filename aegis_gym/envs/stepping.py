@@ -44,6 +44,7 @@ import mujoco
 import numba
 import numpy as np
 
+from aegis_gym.envs.contacts import SubstepContactLog
 from aegis_gym.envs.libero_compat import quiet_imports
 
 quiet_imports()
@@ -154,13 +155,15 @@ class OscPoseStepper:
         self._controller = controller
         self._gains = np.array([controller.kp[0:3], controller.kd[0:3], controller.kp[3:6], controller.kd[3:6]])
 
-    def step(self, action: np.ndarray, after_substep: Callable[[], None] | None = None) -> None:
+    def step(self, action: np.ndarray, contact_log: SubstepContactLog | None = None,
+             at_substep: dict[int, Callable[[], None]] | None = None) -> None:
         """Advance one control step with the (validated, 7-D) ``action``.
 
         Args:
             action: [Δp (3), Δω (3), gripper (1)] in the controller's input units.
-            after_substep: called after each physics substep (contact log, observation sampling),
-                when the data holds what robosuite's ``sim.step()`` leaves there.
+            contact_log: gets the contacts present after each physics substep.
+            at_substep: ``{i: f}``: ``f()`` runs after substep ``i`` (observation samples), when the
+                data holds what robosuite's ``sim.step()`` leaves there.
         """
         model, data, ctrl = self._model, self._data, self._ctrl
         controller, gripper = self._robot.controller, self._gripper
@@ -201,8 +204,10 @@ class OscPoseStepper:
             ctrl[act_1] = bias_1 + weight_1 * finger_1
             ctrl[act_2] = bias_2 + weight_2 * finger_2
             mujoco.mj_step2(model, data)
-            if after_substep is not None:
-                after_substep()
+            if contact_log is not None and data.ncon:
+                contact_log.record(substep, data.contact.geom)
+            if at_substep and substep in at_substep:
+                at_substep[substep]()
         gripper.current_action = np.array([finger_1, finger_2])
         controller.goal_pos, controller.goal_ori = goal_pos, goal_ori
         controller.new_update = True
