@@ -165,8 +165,15 @@ def test_every_registered_env_implements_the_contact_scene_alike(env_id):
         assert corners.ndim == 2 and corners.shape[1] == 3 and len(corners) % 8 == 0
         frame = scene.camera_frame("agentview", segmentation=True)
         assert scene.obstacle_mask(frame, name).any()
-        kinds = {scene.geom_owner(int(g))[0] for g in np.unique(frame.segmentation[frame.segmentation >= 0])}
+        seen = np.unique(frame.segmentation[frame.segmentation >= 0])
+        kinds = {scene.geom_owner(int(g))[0] for g in seen}
         assert "obstacle" in kinds and kinds <= set(OWNER_KINDS)
+        pairs = np.stack([seen, seen[::-1]], axis=1)
+        vector_kinds, vector_names = scene.geom_owners(pairs)
+        assert vector_kinds.shape == vector_names.shape == pairs.shape
+        assert [(k, n) for k, n in zip(vector_kinds.ravel(), vector_names.ravel())] == [
+            scene.geom_owner(int(g)) for g in pairs.ravel()]
+        assert scene.geom_owners(np.zeros((0, 2), dtype=np.int64))[0].shape == (0, 2)
         for call, match in (
             (lambda: scene.obstacle_mask(frame, "cup"), "unknown obstacle 'cup'"),
             (lambda: scene.obstacle_geom_corners("cup"), "unknown obstacle 'cup'"),

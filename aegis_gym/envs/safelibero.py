@@ -616,6 +616,8 @@ class SafeLiberoScene:
             name for name, obj in self._objects.items() if getattr(obj, "category_name", None) in pedestal_categories
         )
         self._geom_owner, self._geom_object = self._owner_table(robot_root)
+        self._owner_kinds = np.array([kind for kind, _ in self._geom_owner])
+        self._owner_names = np.array([name for _, name in self._geom_owner])
         codes = np.full(raw_model.ngeom, OTHER, dtype=np.int8)
         codes[np.isin(geom_root, [self._root_body[name] for name in [*self._obstacle_list, *self.pedestals]])] = WATCHED
         codes[np.asarray(raw_model.body_weldid)[np.asarray(raw_model.geom_bodyid)] == 0] = IMMOBILE
@@ -798,6 +800,14 @@ class SafeLiberoScene:
         if isinstance(geom, bool) or not isinstance(geom, (int, np.integer)) or not 0 <= geom < len(self._geom_owner):
             raise ValueError(f"geom must be a geom id in 0..{len(self._geom_owner) - 1}, got {geom!r}")
         return self._geom_owner[int(geom)]
+
+    def geom_owners(self, geoms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`geom_owner` vectorised: (kinds, names) str arrays shaped like ``geoms`` (e.g. a
+        ``substep_contacts()`` column or the whole (n, 2) pair block)."""
+        geoms = np.asarray(geoms)
+        if geoms.size and (geoms.dtype.kind not in "iu" or geoms.min() < 0 or geoms.max() >= len(self._geom_owner)):
+            raise ValueError(f"geoms must be geom ids in 0..{len(self._geom_owner) - 1}, got {geoms!r}")
+        return self._owner_kinds[geoms], self._owner_names[geoms]
 
     def pedestal_names(self) -> list[str]:
         return list(self.pedestals)

@@ -89,6 +89,9 @@ class ContactScene(SceneInterface, Protocol):
     def geom_owner(self, geom: int) -> tuple[str, str]:
         """``(kind, name)`` of a geom id; kind is one of :data:`aegis_gym.envs.contacts.OWNER_KINDS`."""
 
+    def geom_owners(self, geoms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`geom_owner` of an array of geom ids at once: (kinds, names), str arrays of its shape."""
+
     def pedestal_names(self) -> list[str]:
         """Names of the pedestal objects (movable supports that are not obstacles)."""
 

@@ -481,6 +481,14 @@ class ToyEllipsoidEnv(SceneEnv):
             return "obstacle", self._names[geom - FIRST_OBSTACLE_ID]
         raise ValueError(f"unknown geom {geom!r}; toy geom ids: 0..{FIRST_OBSTACLE_ID + len(self._names) - 1}")
 
+    def geom_owners(self, geoms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`geom_owner` vectorised: (kinds, names) str arrays shaped like ``geoms``."""
+        geoms = np.asarray(geoms)
+        owners = [self.geom_owner(int(geom)) for geom in geoms.ravel()]
+        kinds = np.array([kind for kind, _ in owners], dtype=str).reshape(geoms.shape)
+        names = np.array([name for _, name in owners], dtype=str).reshape(geoms.shape)
+        return kinds, names
+
     def pedestal_names(self) -> list[str]:
         """The toy has no pedestals."""
         return []
