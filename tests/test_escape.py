@@ -32,6 +32,7 @@ def test_it_engages_only_after_a_full_window_of_blocked_steps():
         (PUSH, True, PUSH),  # the filter intervened but left the motion: not blocked
         (CANCELLED, False, PUSH),  # no intervention (the policy itself slowed down)
         (CANCELLED, True, 0.05 * PUSH),  # the policy barely moves: nothing to unblock
+        (CANCELLED, True, np.array([0.1, 0.0, -0.9, 0.0, 0.0, 0.0, -1.0])),  # a blocked descent: climbing won't help
     ],
 )
 def test_what_is_not_a_stall(safe, intervened, nominal):
@@ -89,6 +90,7 @@ def test_the_sent_action_is_still_certified():
         ({"window": 0}, "window must be an int >= 1"),
         ({"max_steps": True}, "max_steps must be an int >= 1"),
         ({"speed": 0.0}, "speed must be a finite number > 0"),
+        ({"min_across": -0.1}, "min_across must be a finite number >= 0"),
         ({"direction": (0.0, 0.0, 0.0)}, "direction must be non-zero"),
         ({"direction": (0.0, np.nan, 1.0)}, "direction must be finite"),
     ],

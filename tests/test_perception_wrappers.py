@@ -332,3 +332,33 @@ def test_constructor_arguments_are_recorded():
     env = EllipsoidFitWrapper(ObstacleGroundingWrapper(FakeSceneEnv(), update_every=5), min_points=20)
     assert env._saved_kwargs["min_points"] == 20
     assert env.env._saved_kwargs["update_every"] == 5
+
+
+def test_clearance_grows_every_obstacle_semi_axis_and_bad_values_are_refused():
+    import aegis_gym
+
+    plain = EllipsoidFitWrapper(ObstacleGroundingWrapper(gym.make(aegis_gym.TOY_ID)))
+    grown = EllipsoidFitWrapper(ObstacleGroundingWrapper(gym.make(aegis_gym.TOY_ID)), clearance=0.01)
+    before, after = plain.reset(seed=3)[1]["ellipsoids"], grown.reset(seed=3)[1]["ellipsoids"]
+    np.testing.assert_allclose(after["semi_axes"][0], before["semi_axes"][0] + 0.01)
+    np.testing.assert_allclose(after["center"][0], before["center"][0])
+    for bad in (-0.01, np.inf, True, "1cm"):
+        with pytest.raises(ValueError, match="clearance must be a finite number >= 0"):
+            EllipsoidFitWrapper(ObstacleGroundingWrapper(gym.make(aegis_gym.TOY_ID)), clearance=bad)
+
+
+def test_the_collision_mesh_gripper_encloses_the_grippers_points_and_follows_the_pose():
+    import aegis_gym
+    from aegis_gym.geometry import Ellipsoid
+
+    env = EllipsoidFitWrapper(ObstacleGroundingWrapper(gym.make(aegis_gym.TOY_ID)), gripper_geometry="collision_mesh")
+    _, info = env.reset(seed=1)
+    scene = env.unwrapped.scene
+    for _ in range(3):
+        gripper = Ellipsoid(info["ellipsoids"]["ee_center"], info["ellipsoids"]["ee_rotation"],
+                            info["ellipsoids"]["ee_semi_axes"])
+        assert gripper.contains(scene.gripper_points() + 1e-9 * (gripper.center - scene.gripper_points())).all()
+        np.testing.assert_allclose(info["ellipsoids"]["protected_center"][0], gripper.center)
+        _, _, _, _, info = env.step(np.array([0.3, -0.2, 0.1, 0.2, 0.0, 0.1, -1.0]))
+    with pytest.raises(ValueError, match="gripper_geometry must be one of"):
+        EllipsoidFitWrapper(ObstacleGroundingWrapper(gym.make(aegis_gym.TOY_ID)), gripper_geometry="mesh")

@@ -7,7 +7,9 @@ front of it until the episode times out. A safety-blind policy (the scripted exp
 never saw obstacles) does not replan, so the stall is permanent.
 
 :class:`StallEscape` watches the filter's results and, after ``window`` consecutive *blocked*
-steps (the filter intervened and left less than ``blocked_ratio`` of the nominal translation),
+steps (the filter intervened and left less than ``blocked_ratio`` of the nominal translation,
+and the nominal translation ran mostly across ``direction``: a blocked *descent* onto a grasp next to
+an obstacle is not helped by climbing),
 raises the **reference**'s velocity along ``direction`` (default: straight up, over obstacles that
 stand on a table) to at least ``speed``, keeping its other components, until the filter has not intervened for ``release_steps``
 steps (the way is clear) or ``max_steps`` have passed. Only the reference changes: the action
@@ -48,6 +50,8 @@ class StallEscape:
         blocked_ratio: a step is blocked when the filter intervened and the safe translation is
             shorter than this share of the nominal one.
         min_speed: nominal translations shorter than this (action units) are not attempts to move.
+        min_across: the least share of the nominal translation's length that must lie across
+            ``direction`` for a blocked step to count (0.5: at least as much sideways as along).
         speed: the least velocity along ``direction`` of the escaping reference (action units, > 0).
         direction: (3,) world direction of the escape (normalised); up by default.
         max_steps: longest escape (steps, ≥ 1); then it waits for a new stall.
@@ -61,6 +65,7 @@ class StallEscape:
     window: int = 10
     blocked_ratio: float = 0.25
     min_speed: float = 0.1
+    min_across: float = 0.5
     speed: float = 1.0
     direction: tuple[float, float, float] = (0.0, 0.0, 1.0)
     max_steps: int = 60
@@ -78,6 +83,7 @@ class StallEscape:
                 raise ValueError(f"{name} must be an int >= 1; got {value!r}")
         self.blocked_ratio = positive_float("blocked_ratio", self.blocked_ratio)
         self.min_speed = positive_float("min_speed", self.min_speed, allow_zero=True)
+        self.min_across = positive_float("min_across", self.min_across, allow_zero=True)
         self.speed = positive_float("speed", self.speed)
         direction = finite_array("direction", self.direction, (3,))
         norm = float(np.linalg.norm(direction))
@@ -112,7 +118,11 @@ class StallEscape:
             return
         wanted = math.sqrt(float(nominal[0]) ** 2 + float(nominal[1]) ** 2 + float(nominal[2]) ** 2)
         got = math.sqrt(float(safe[0]) ** 2 + float(safe[1]) ** 2 + float(safe[2]) ** 2)
-        blocked = intervened and wanted >= self.min_speed and got < self.blocked_ratio * wanted
+        along = float(nominal[0]) * self.direction[0] + float(nominal[1]) * self.direction[1] + float(
+            nominal[2]) * self.direction[2]
+        across = math.sqrt(max(wanted * wanted - along * along, 0.0))
+        blocked = (intervened and wanted >= self.min_speed and got < self.blocked_ratio * wanted
+                   and across >= self.min_across * wanted)
         self._blocked = self._blocked + 1 if blocked else 0
         if self._blocked >= self.window:
             self.active = True

@@ -54,6 +54,9 @@ OBSTACLE_SETS = ("identified", "with_support", "non_task")
 DEFAULT_CAMERAS = ("agentview", "backview")
 TALL_OBJECT_KEYWORDS = ("orange juice", "milk", "alphabet soup")
 PROTECTED_PARTS = ("gripper", "carried_object", "arm")
+GRIPPER_GEOMETRIES = ("paper", "collision_mesh")
+DEFAULT_CLEARANCE = 0.0
+"""m added to every obstacle semi-axis (see EllipsoidFitWrapper's ``clearance``)."""
 ARM_LINKS = ("robot0_link4", "robot0_link5", "robot0_link6", "robot0_link7")
 """The forearm and wrist links of robosuite's Panda (link7 has only visual meshes; they size its ellipsoid)."""
 GRASP_REGION = ((-0.12, 0.12), (-0.12, 0.12), (-0.06, 0.25))
@@ -574,6 +577,15 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         tall_object_keywords: instruction phrases that select ``tall_object_semi_axes``.
         min_points: fewest grounded points that get an ellipsoid.
         min_semi_axis: smallest obstacle semi-axis (flat or thin clouds), see ``fit_mvee``.
+        gripper_geometry: ``"paper"`` (the gripper slot is ``ee_semi_axes`` at ``ee_offset``, the
+            paper's proxy) or ``"collision_mesh"`` (the MVEE of the gripper's own geometry,
+            ``scene.gripper_points()`` with the fingers open after reset, in the end-effector frame:
+            for robosuite's Panda semi-axes ≈ (0.033, 0.088, 0.129) m, half the paper's volume).
+        clearance: metres added to every semi-axis of every obstacle ellipsoid (≥ 0). The cameras
+            see an obstacle's near faces only, and the MVEE of what they see can fall short of the
+            hidden ones: 98–100 % of an obstacle's mesh vertices lie inside the fitted ellipsoid
+            grown by 1 cm (SafeLIBERO, ``oracle_seg``), and a filter that slides the gripper round
+            an obstacle reaches exactly those faces.
         max_obstacles: number of obstacle slots in ``info["ellipsoids"]`` (int ≥ 1).
         protect: which parts of the robot are protected: any of ``"gripper"``,
             ``"carried_object"``, ``"arm"``.
@@ -609,6 +621,8 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         min_semi_axis: float = 0.005,
         max_obstacles: int = 1,
         protect: Sequence[str] = ("gripper",),
+        gripper_geometry: str = "paper",
+        clearance: float = DEFAULT_CLEARANCE,
         arm_links: Sequence[str] = ARM_LINKS,
     ) -> None:
         require_scene(env, "EllipsoidFitWrapper")
@@ -627,6 +641,13 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         require_count("min_points", min_points)
         require_positive("min_semi_axis", min_semi_axis)
         require_count("max_obstacles", max_obstacles)
+        if isinstance(clearance, bool) or not isinstance(clearance, (int, float, np.floating)) or not (
+                0.0 <= float(clearance) < np.inf):
+            raise ValueError(f"clearance must be a finite number >= 0 (m), got {clearance!r}")
+        if gripper_geometry not in GRIPPER_GEOMETRIES:
+            raise ValueError(f"gripper_geometry must be one of {list(GRIPPER_GEOMETRIES)}, got {gripper_geometry!r}")
+        if gripper_geometry == "collision_mesh":
+            _scene_method(env.unwrapped.scene, "gripper_points", "gripper_geometry='collision_mesh'")
         protect = (protect,) if isinstance(protect, str) else tuple(protect)
         unknown = [part for part in protect if part not in PROTECTED_PARTS]
         if not protect or unknown or len(set(protect)) != len(protect):
@@ -648,6 +669,8 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             max_obstacles=max_obstacles,
             protect=protect,
             arm_links=links,
+            gripper_geometry=gripper_geometry,
+            clearance=clearance,
         )
         gym.Wrapper.__init__(self, env)
         self.ee_semi_axes = semi_axes["ee_semi_axes"]
@@ -657,6 +680,9 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.min_points = int(min_points)
         self.min_semi_axis = float(min_semi_axis)
         self.max_obstacles = int(max_obstacles)
+        self.clearance = float(clearance)
+        self.gripper_geometry = gripper_geometry
+        self._gripper_mesh: Ellipsoid | None = None  # the collision_mesh gripper in the EE frame, fitted once
         self.protect = protect
         self.arm_links = links if "arm" in protect else ()
         names: list[str] = []
@@ -685,6 +711,11 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         instruction = str(info.get("instruction", "")).lower()
         tall = any(keyword in instruction for keyword in self.tall_object_keywords) and "carried_object" not in self.protect
         self._episode_semi_axes = self.tall_object_semi_axes if tall else self.ee_semi_axes
+        if self.gripper_geometry == "collision_mesh" and self._gripper_mesh is None:
+            scene = self.env.unwrapped.scene
+            position, quat = scene.ee_pose()
+            local = (np.asarray(scene.gripper_points(), dtype=np.float64) - position) @ quat_to_matrix(quat)
+            self._gripper_mesh = fit_mvee(local)
         self._fitted_at = None
         self._carried_source = self._carried_shape = None
         self._write(info)
@@ -707,7 +738,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _refit_obstacles(self) -> None:
         start = time.perf_counter()
         clouds = self._grounding_attr("clouds")
-        fitted = [(cloud.name, cloud.role, fit_mvee(cloud.points, min_semi_axis=self.min_semi_axis))
+        fitted = [(cloud.name, cloud.role, self._grown(fit_mvee(cloud.points, min_semi_axis=self.min_semi_axis)))
                   for cloud in clouds if len(cloud.points) >= self.min_points]
         if len(fitted) > self.max_obstacles:
             raise ValueError(
@@ -716,6 +747,11 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             )
         self._obstacles = fitted
         self._fit_ms = (time.perf_counter() - start) * 1e3
+
+    def _grown(self, ellipsoid: Ellipsoid) -> Ellipsoid:
+        if not self.clearance:
+            return ellipsoid
+        return Ellipsoid(ellipsoid.center, ellipsoid.rotation, ellipsoid.semi_axes + self.clearance)
 
     def _carried_world(self, scene: Any) -> Ellipsoid | None:
         """The carried object's ellipsoid now (fitted once per capture in its frame), or None."""
@@ -755,7 +791,10 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._fitted_at = grounding["updated_at_step"]
         scene = self.env.unwrapped.scene
         position, quat = scene.ee_pose()
-        ee = Ellipsoid.attached(position, quat, self._episode_semi_axes, self.ee_offset)
+        if self._gripper_mesh is not None:
+            ee = _posed(self._gripper_mesh, np.asarray(position, dtype=np.float64), quat_to_matrix(quat))
+        else:
+            ee = Ellipsoid.attached(position, quat, self._episode_semi_axes, self.ee_offset)
         obstacles = _slots([e for _, _, e in self._obstacles], self.max_obstacles)
         protected = self._protected(scene, ee)
         names = [name for name, _, _ in self._obstacles] + [""] * (self.max_obstacles - len(self._obstacles))

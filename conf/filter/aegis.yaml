@@ -7,6 +7,8 @@ grounding:                    # merged over perception.grounding (ObstacleGround
 fit:                          # EllipsoidFitWrapper
   protect: [gripper]          # any of gripper, carried_object, arm (robot0_link4..7)
   max_obstacles: 1            # obstacle slots (with_support needs 2)
+  gripper_geometry: paper     # paper: ee_semi_axes at ee_offset | collision_mesh: the MVEE of the gripper's meshes
+  clearance: 0.0              # m added to every obstacle semi-axis (the cameras see the near faces only)
   ee_semi_axes: [0.06, 0.12, 0.11]   # gripper ellipsoid in the end-effector frame (m); = aegis_gym.geometry.gripper
   ee_offset: [0.0, 0.0, -0.08]
   min_semi_axis: 0.005               # smallest obstacle semi-axis (flat or thin clouds)

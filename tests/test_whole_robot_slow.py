@@ -1,0 +1,77 @@
+"""Whole-robot protection on the real simulator (slow): the link-row model against MuJoCo, the forearm
+and the carried object kept off the obstacle by aegis_wb, and the substep monitor catching contacts
+that a once-per-step check misses."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import aegis_gym
+from aegis_gym.policies.scripted import ScriptedExpert
+from aegis_gym.wrappers import make_safe_env
+
+ROOT = Path(__file__).resolve().parents[1]
+ORACLE_SEG = {"identify": "oracle", "ground": "segmentation", "keep_fraction": 1.0, "voxel_size": 0.005}
+WHOLE_ROBOT = {  # conf/filter/aegis_wb.yaml with conf/perception/oracle_seg.yaml
+    "grounding": {**ORACLE_SEG, "obstacle_set": "with_support", "carried_object": True},
+    "fit": {"protect": ["gripper", "carried_object", "arm"], "max_obstacles": 2},
+    "cbf": {"mode": "full", "escape": {}},
+}
+BARE = {"grounding": None, "fit": None, "cbf": None}
+
+
+def run_expert(layer: dict, suite: str, task: int, level: str, episode: int) -> tuple[dict, list[tuple[bool, bool]]]:
+    """One scripted-expert episode; returns the last info and, per step, (substep contact, end-of-step contact)."""
+    env = make_safe_env(aegis_gym.SAFELIBERO_ID, **layer, monitor={}, suite=suite, task=task, level=level, cameras=())
+    try:
+        obs, info = env.reset(options={"episode": episode})
+        expert = ScriptedExpert()
+        expert.bind(env)
+        expert.reset(info)
+        scene = env.unwrapped.scene
+        contacts = []
+        while True:
+            obs, _, terminated, truncated, info = env.step(expert.act(obs, info))
+            contacts.append((info["collision"]["contact_now"], bool(scene.obstacle_contacts())))
+            if terminated or truncated:
+                return info, contacts
+    finally:
+        env.close()
+
+
+@pytest.mark.slow
+def test_the_link_row_model_predicts_the_measured_rate_of_h():
+    spec = importlib.util.spec_from_file_location("check_link_model", ROOT / "scripts" / "check_link_model.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    result = module.measure(steps=40)
+    for name, row in result["rows"].items():
+        assert row["substep_samples"] >= 20, name
+        assert row["substep_median_rel_error"] <= 0.1, (name, row)  # the row structure itself
+        assert row["twist_median_rel_error"] <= 0.2, (name, row)  # step to step, as the filter sees it
+        assert row["commanded_over_measured_median"] > 1.0, (name, row)  # the command model is conservative
+    assert result["met"] is True
+
+
+# (scenario, episode, the body the bare expert first disturbs the obstacle with)
+SWEEPS = [
+    pytest.param(("spatial", 3, "II"), 0, "arm", id="forearm-spatial-3-II", marks=pytest.mark.ci),
+    pytest.param(("spatial", 2, "II"), 0, "carried_object", id="carried-bowl-spatial-2-II"),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("scenario", "episode", "cause"), SWEEPS)
+def test_a_collision_the_bare_expert_makes_with_the_arm_or_its_load_is_prevented_by_aegis_wb(scenario, episode, cause):
+    bare, contacts = run_expert(BARE, *scenario, episode)
+    assert bare["collision"]["collided"] and bare["collision"]["collision_cause"] == cause, bare["collision"]
+    # contacts begin and end between control steps: the substep monitor sees steps the end-of-step check misses
+    assert any(substep and not end_of_step for substep, end_of_step in contacts)
+    safe, _ = run_expert(WHOLE_ROBOT, *scenario, episode)
+    assert not safe["collision"]["collided"], safe["collision"]
+    assert safe["collision"]["collision_cause"] == "none"
+    assert np.isfinite(safe["cbf"]["h_min"]) and safe["cbf"]["intervention_count"] > 0
