@@ -22,6 +22,9 @@ import numpy as np
 
 from aegis_gym.errors import ConfigError
 
+_SMALL = 64
+"""Arrays up to this size are screened for non-finite entries in plain floats."""
+
 
 def _real(name: str, value: object, requirement: str) -> float:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
@@ -113,9 +116,13 @@ def finite_array(name: str, value: object, shape: tuple[int | None, ...]) -> np.
         array = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as error:
         raise ConfigError(f"{name} must be a numeric array of shape {shape_text(shape)}; got {value!r}") from error
-    if array.ndim != len(shape) or any(want is not None and got != want for got, want in zip(array.shape, shape)):
+    if array.shape != shape and (
+        array.ndim != len(shape) or any(want is not None and got != want for got, want in zip(array.shape, shape))
+    ):
         raise ConfigError(f"{name} must have shape {shape_text(shape)}; got shape {array.shape}")
-    if not np.isfinite(array).all():
+    # Small arrays (poses, shapes: the filter's hot path): a float sum screens them faster than numpy;
+    # inf/NaN make it non-finite.
+    if not (array.size <= _SMALL and math.isfinite(sum(array.ravel().tolist()))) and not np.isfinite(array).all():
         raise ConfigError(f"{name} must be finite; got {value_text(array)}")
     return array
 

@@ -9,6 +9,8 @@ so code that catches ``ValueError`` or ``OSError`` keeps working:
   policy server that cannot be reached, times out or reports an error.
 - ``aegis_gym.envs.datapack.DataPackError`` (``FileNotFoundError``): the SafeLIBERO data pack
   is missing or incomplete.
+- :class:`StackError` (also a ``RuntimeError``): a wrapper stack missing the layer a wrapper reads
+  (the message names the wrapper to add and where).
 - the pipeline's ``ResumeConflictError`` (a ``ConfigError``: the run directory holds another
   config; :mod:`aegis_gym.pipeline.resume`) and ``WorkerCrashError`` (``RuntimeError``: worker
   processes keep dying; :mod:`aegis_gym.pipeline.workers`).
@@ -31,3 +33,7 @@ class AegisGymError(Exception):
 
 class ConfigError(AegisGymError, ValueError):
     """A bad argument or configuration value: the message names it and what would be valid."""
+
+
+class StackError(AegisGymError, RuntimeError):
+    """A safety-layer wrapper whose producer is missing from the stack (or sits outside it)."""

@@ -47,7 +47,7 @@ def test_keep_nearest_fraction_drops_the_farthest_fifth():
     np.testing.assert_array_equal(kept, core)  # order preserved, every outlier gone
     assert len(keep_nearest_fraction(core[:3], 0.8)) == 3  # ceil(2.4)
     assert len(keep_nearest_fraction(np.zeros((0, 3)))) == 0
-    with pytest.raises(ValueError, match=r"fraction must lie in \(0, 1\], got 0.0"):
+    with pytest.raises(ValueError, match=r"fraction must be a finite number in \(0.0, 1.0\]; got 0.0"):
         keep_nearest_fraction(core, 0.0)
 
 
@@ -94,9 +94,9 @@ def test_dbscan_with_too_few_points_keeps_the_input():
     result = dbscan_largest_cluster(grid_plate(3, 2, 0.01))
     assert result.kept_input and len(result.points) == 6
     assert result.reason == "dbscan skipped: 6 points (min_points=10), input kept"
-    with pytest.raises(ValueError, match="eps must be > 0"):
+    with pytest.raises(ValueError, match=r"eps \(or None to size it to the cloud\) must be a finite number > 0"):
         dbscan_largest_cluster(grid_plate(3, 2, 0.01), eps=-1.0)
-    with pytest.raises(ValueError, match="min_points must be >= 1, got 0"):
+    with pytest.raises(ValueError, match="min_points must be an integer >= 1; got 0"):
         dbscan_largest_cluster(grid_plate(3, 2, 0.01), min_points=0)
 
 
@@ -108,7 +108,7 @@ def test_voxel_downsample_bounds_the_count_and_keeps_the_extent():
     gap = np.linalg.norm(plate[:, None, :] - down[None, :, :], axis=2).min(axis=1)
     assert gap.max() < 0.01 * np.sqrt(2)  # every input point is represented within its cell
     assert voxel_downsample(np.zeros((0, 3)), 0.01).shape == (0, 3)
-    with pytest.raises(ValueError, match="voxel_size must be > 0, got 0"):
+    with pytest.raises(ValueError, match="voxel_size must be a finite number > 0; got 0"):
         voxel_downsample(plate, 0)
 
 

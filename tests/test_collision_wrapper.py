@@ -129,7 +129,7 @@ def test_constructor_arguments_are_recorded_and_checked():
     assert spec.kwargs == {"terminate_on_collision": False, "displacement_threshold_m": 0.002, "criterion": "contact"}
     with pytest.raises(TypeError, match="needs env.unwrapped.scene implementing"):
         CollisionMonitorWrapper(gym.make("CartPole-v1"))
-    with pytest.raises(ValueError, match="displacement_threshold_m must be > 0, got -1"):
+    with pytest.raises(ValueError, match="displacement_threshold_m must be a finite number > 0; got -1"):
         CollisionMonitorWrapper(ToyEllipsoidEnv(), displacement_threshold_m=-1)
     with pytest.raises(ValueError, match="criterion must be one of"):
         CollisionMonitorWrapper(ToyEllipsoidEnv(), criterion="touch")

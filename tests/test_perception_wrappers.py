@@ -316,15 +316,15 @@ def test_constructor_errors():
         ObstacleGroundingWrapper(env, identify="vlm")
     with pytest.raises(ValueError, match=r"keep_fraction must lie in \(0, 1\], got 1.5"):
         ObstacleGroundingWrapper(env, keep_fraction=1.5)
-    with pytest.raises(ValueError, match=r"voxel_size \(or None\) must be > 0, got 0"):
+    with pytest.raises(ValueError, match=r"voxel_size \(or None\) must be a finite number > 0; got 0"):
         ObstacleGroundingWrapper(env, voxel_size=0)
     with pytest.raises(ValueError, match=r"ee_semi_axes must be 3 positive lengths, got \(0.1, -0.1, 0.1\)"):
         EllipsoidFitWrapper(env, ee_semi_axes=(0.1, -0.1, 0.1))
     with pytest.raises(ValueError, match="ee_offset must be 3 finite numbers"):
         EllipsoidFitWrapper(env, ee_offset=(0.0, 0.0))
-    with pytest.raises(ValueError, match="min_points must be an int >= 1, got 0"):
+    with pytest.raises(ValueError, match="min_points must be an integer >= 1; got 0"):
         EllipsoidFitWrapper(env, min_points=0)
-    with pytest.raises(ValueError, match="max_obstacles must be an int >= 1, got 0"):
+    with pytest.raises(ValueError, match="max_obstacles must be an integer >= 1; got 0"):
         EllipsoidFitWrapper(env, max_obstacles=0)
 
 

@@ -21,7 +21,7 @@ from aegis_gym.perception import (
     parse_answer,
     preferred_names_for_suite,
 )
-from aegis_gym.perception import identify as identify_module
+from aegis_gym import retry as retry_module
 from perception_fakes import FakeChatServer, chat_reply
 
 PREFERRED = {
@@ -47,9 +47,14 @@ def client(server: FakeChatServer, **kwargs) -> VLMClient:
 
 @pytest.fixture
 def no_sleep(monkeypatch):
-    """Record backoff sleeps instead of sleeping."""
+    """Record the retry budget's backoff sleeps instead of sleeping (the one budget all clients share)."""
     slept: list[float] = []
-    monkeypatch.setattr(identify_module, "sleep", slept.append)
+
+    class Clock:
+        monotonic = staticmethod(time.monotonic)
+        sleep = staticmethod(slept.append)
+
+    monkeypatch.setattr(retry_module, "time", Clock)
     return slept
 
 
@@ -166,9 +171,9 @@ def test_client_argument_errors():
         VLMClient("127.0.0.1:8000", "m")
     with pytest.raises(ValueError, match="model must be a non-empty string"):
         VLMClient("http://127.0.0.1:8000/v1", "")
-    with pytest.raises(ValueError, match="timeout_s must be > 0, got 0"):
+    with pytest.raises(ValueError, match="timeout_s must be a finite number > 0; got 0"):
         VLMClient("http://127.0.0.1:8000/v1", "m", timeout_s=0)
-    with pytest.raises(ValueError, match="max_retries must be >= 0, got -1"):
+    with pytest.raises(ValueError, match="max_retries must be an integer >= 0; got -1"):
         VLMClient("http://127.0.0.1:8000/v1", "m", max_retries=-1)
     with pytest.raises(ValueError, match="image_format must be 'png' or 'jpeg', got 'gif'"):
         VLMClient("http://127.0.0.1:8000/v1", "m", image_format="gif")

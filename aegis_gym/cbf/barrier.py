@@ -33,7 +33,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from aegis_gym.geometry import Ellipsoid
-from aegis_gym.geometry._checks import finite_array
+from aegis_gym.checks import finite_array
 
 __all__ = ["BarrierTerms", "BarrierValue", "barrier", "barrier_terms", "separation_distance"]
 

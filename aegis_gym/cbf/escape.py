@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from aegis_gym.geometry._checks import finite_array, positive_float
+from aegis_gym.checks import finite_array, positive_float
 
 __all__ = ["StallEscape"]
 

@@ -71,7 +71,7 @@ import numpy as np
 from aegis_gym.cbf.barrier import barrier_terms, shape_entries
 from aegis_gym.cbf.qp import least_violation, solve_rows
 from aegis_gym.geometry import Ellipsoid
-from aegis_gym.geometry._checks import finite_array, positive_float, value_text
+from aegis_gym.checks import finite_array, positive_float, value_text
 from aegis_gym.geometry.rotations import quat_to_matrix, quat_to_matrix_entries
 
 __all__ = [

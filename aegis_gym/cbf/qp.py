@@ -37,7 +37,7 @@ from operator import ge, mul, sub
 import daqp
 import numpy as np
 
-from aegis_gym.geometry._checks import finite_array, positive_float, value_text
+from aegis_gym.checks import finite_array, positive_float, value_text
 
 __all__ = ["RESIDUAL_TOLERANCE", "CBFQPSolution", "one_row", "solve_cbf_qp"]
 

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from aegis_gym.geometry._checks import finite_array, value_text
+from aegis_gym.checks import finite_array, value_text
 from aegis_gym.geometry.rotations import quat_to_matrix
 
 __all__ = ["Ellipsoid", "contact_function"]

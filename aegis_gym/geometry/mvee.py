@@ -12,7 +12,7 @@ import numpy as np
 from scipy.linalg import lapack
 from scipy.spatial import ConvexHull
 
-from aegis_gym.geometry._checks import finite_array, positive_float
+from aegis_gym.checks import finite_array, positive_float
 from aegis_gym.geometry.ellipsoid import Ellipsoid
 
 __all__ = ["fit_mvee", "mvee_reference"]

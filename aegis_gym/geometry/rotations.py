@@ -10,7 +10,7 @@ from typing import TypeVar
 
 import numpy as np
 
-from aegis_gym.geometry._checks import value_text
+from aegis_gym.checks import value_text
 
 __all__ = [
     "axis_angle_to_matrix",

@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from aegis_gym.checks import count, float_in, positive_float
+
 DEFAULT_KEEP_FRACTION = 0.8
 DEFAULT_EPS_SCALE = 3.0  # × the 10-NN spacing: keeps a fused two-camera cloud whole (1.5 split off the sparser view)
 DEFAULT_MIN_POINTS = 10
@@ -66,9 +68,7 @@ def keep_nearest_fraction(points: np.ndarray, fraction: float = DEFAULT_KEEP_FRA
         [0.1, 0.1, 0.0]
     """
     points = _check_points(points)
-    fraction = float(fraction)
-    if not 0.0 < fraction <= 1.0:
-        raise ValueError(f"fraction must lie in (0, 1], got {fraction!r}")
+    fraction = float_in("fraction", fraction, 0.0, 1.0, low_open=True)
     keep = math.ceil(fraction * len(points))
     if keep >= len(points):
         return points
@@ -86,8 +86,7 @@ def neighbour_spacing(points: np.ndarray, k: int = 1) -> float:
     from scipy.spatial import cKDTree
 
     points = _check_points(points)
-    if int(k) < 1:
-        raise ValueError(f"k must be >= 1, got {k!r}")
+    k = count("k", k)
     if len(points) <= int(k):
         return 0.0
     distances, _ = cKDTree(points).query(points, k=int(k) + 1)
@@ -141,16 +140,11 @@ def dbscan_largest_cluster(
         (200, 2)
     """
     points = _check_points(points)
-    min_points = int(min_points)
-    if min_points < 1:
-        raise ValueError(f"min_points must be >= 1, got {min_points!r}")
+    min_points = count("min_points", min_points)
     if eps is None:
-        if float(eps_scale) <= 0.0:
-            raise ValueError(f"eps_scale must be > 0, got {eps_scale!r}")
-        eps = float(eps_scale) * neighbour_spacing(points, k=min_points)
-    elif float(eps) <= 0.0:
-        raise ValueError(f"eps must be > 0 (or None to size it to the cloud), got {eps!r}")
-    eps = float(eps)
+        eps = positive_float("eps_scale", eps_scale) * neighbour_spacing(points, k=min_points)
+    else:
+        eps = positive_float("eps (or None to size it to the cloud)", eps)
     if len(points) < min_points or eps <= 0.0:
         return ClusterResult(
             points, 0.0, 0, True, f"dbscan skipped: {len(points)} points (min_points={min_points}), input kept"
@@ -174,8 +168,7 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
         2
     """
     points = _check_points(points)
-    if not float(voxel_size) > 0.0:
-        raise ValueError(f"voxel_size must be > 0, got {voxel_size!r}")
+    positive_float("voxel_size", voxel_size)
     if len(points) == 0:
         return points
     return np.asarray(_point_cloud(points).voxel_down_sample(float(voxel_size)).points, dtype=np.float64)

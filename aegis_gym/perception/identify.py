@@ -18,10 +18,14 @@ import os
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from time import perf_counter, sleep
+from time import perf_counter
 from typing import Any
 
 import numpy as np
+
+from aegis_gym.checks import count, positive_float
+from aegis_gym.errors import AegisGymError
+from aegis_gym.retry import RetryBudget
 
 # Obstacle categories by body-name stem (a body "moka_pot_small_obstacle_1" has stem "moka_pot").
 # ``phrase`` is the category's canonical name (the benchmark's preferred name; also the detector
@@ -278,7 +282,7 @@ class Identification:
     elapsed_ms: float = 0.0
 
 
-class VLMUnavailableError(RuntimeError):
+class VLMUnavailableError(AegisGymError, RuntimeError):
     """The VLM endpoint did not answer :meth:`VLMClient.check` (raised at start, never mid-episode)."""
 
 
@@ -322,12 +326,10 @@ class VLMClient:
             raise ValueError(f"base_url must be an http(s) URL, got {base_url!r}")
         if not isinstance(model, str) or not model:
             raise ValueError(f"model must be a non-empty string, got {model!r}")
-        if float(timeout_s) <= 0:
-            raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
-        if int(max_retries) < 0:
-            raise ValueError(f"max_retries must be >= 0, got {max_retries!r}")
-        if float(backoff_s) < 0:
-            raise ValueError(f"backoff_s must be >= 0, got {backoff_s!r}")
+        positive_float("timeout_s", timeout_s)
+        count("max_retries", max_retries, minimum=0)
+        positive_float("backoff_s", backoff_s, allow_zero=True)
+        count("max_tokens", max_tokens)
         if image_format not in ("png", "jpeg"):
             raise ValueError(f"image_format must be 'png' or 'jpeg', got {image_format!r}")
         self.url = base_url.rstrip("/") + "/chat/completions"
@@ -395,21 +397,22 @@ class VLMClient:
             {"type": "image_url", "image_url": {"url": encode_image(rgb, self.image_format)}},
         ]
         body = self.request_body(content, self.max_tokens)
-        reason = ""
-        for attempt in range(self.max_retries + 1):
-            if attempt:
-                sleep(self.backoff_s * 2 ** (attempt - 1))
+        budget = RetryBudget(0.0, self.max_retries, initial_delay_s=self.backoff_s,
+                             max_delay_s=self.backoff_s * 2 ** max(self.max_retries - 1, 0))
+        attempts = 0
+        while True:
+            attempts += 1
             text, reason, retryable = self._post_once(body)
             if text is not None:
                 elapsed = (perf_counter() - start) * 1e3
                 name = parse_answer(text, preferred_names)
                 if not name:
-                    return Identification("", "fallback", f"unusable answer {text[:120]!r}", text, attempt + 1, elapsed)
-                return Identification(name, "ok", "", text, attempt + 1, elapsed)
-            if not retryable:
+                    return Identification("", "fallback", f"unusable answer {text[:120]!r}", text, attempts, elapsed)
+                return Identification(name, "ok", "", text, attempts, elapsed)
+            if not (retryable and budget.wait_after_failure()):
                 break
         elapsed = (perf_counter() - start) * 1e3
-        return Identification("", "fallback", reason, "", attempt + 1, elapsed)
+        return Identification("", "fallback", reason, "", attempts, elapsed)
 
     def check(self) -> None:
         """Fail fast when the endpoint is unusable: one short text request, no retries.

@@ -5,10 +5,10 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 from gymnasium import spaces
 
 from aegis_gym.envs.scene import SceneInterface
+from aegis_gym.errors import StackError
 
 
 def require_scene(env: gym.Env, wrapper: str) -> None:
@@ -29,27 +29,10 @@ def require_pose_actions(env: gym.Env, wrapper: str) -> None:
 
 
 def require_info(info: dict[str, Any], key: str, consumer: str, producer: str) -> Any:
-    """``info[key]``, or a RuntimeError that says which wrapper to add and where."""
+    """``info[key]``, or a :class:`~aegis_gym.errors.StackError` that says which wrapper to add and where."""
     if key not in info:
-        raise RuntimeError(
+        raise StackError(
             f"{consumer} needs info[{key!r}], which the inner env did not return: put {producer} inside "
             f"{consumer} (aegis_gym.make_safe_env builds the stack in the right order)"
         )
     return info[key]
-
-
-
-def require_positive(name: str, value: Any) -> None:
-    """``ValueError`` unless ``value`` is a number > 0 (NaN fails too)."""
-    try:
-        positive = float(value) > 0.0
-    except (TypeError, ValueError):
-        positive = False
-    if not positive:
-        raise ValueError(f"{name} must be > 0, got {value!r}")
-
-
-def require_count(name: str, value: Any) -> None:
-    """``ValueError`` unless ``value`` is an int >= 1 (bools refused)."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be an int >= 1, got {value!r}")

@@ -11,6 +11,7 @@ from aegis_gym.cbf import EllipsoidCBF, FilterReport, ProtectedEllipsoid, barrie
 from aegis_gym.cbf.escape import StallEscape
 from aegis_gym.cbf.filter import ROTATION_RATE
 from aegis_gym.envs.actions import clip_pose_action
+from aegis_gym.errors import StackError
 from aegis_gym.geometry import Ellipsoid, quat_to_matrix
 from aegis_gym.wrappers._checks import require_info, require_pose_actions, require_scene
 
@@ -173,7 +174,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         ellipsoids = require_info(info, "ellipsoids", "CBFActionWrapper", producer)
         missing = [key for key in PROTECTED_FIELDS if key not in ellipsoids]
         if missing:
-            raise RuntimeError(f"info['ellipsoids'] lacks {missing}: its producer must write the protected "
+            raise StackError(f"info['ellipsoids'] lacks {missing}: its producer must write the protected "
                                "ellipsoids (see docs/info_contract.md; EllipsoidFitWrapper does)")
         count = int(ellipsoids["count"])
         rows = {key: np.asarray(ellipsoids[key], dtype=np.float64)[:count] for key in OBSTACLE_FIELDS}

@@ -8,7 +8,8 @@ import gymnasium as gym
 import numpy as np
 
 from aegis_gym.envs.scene import ContactScene
-from aegis_gym.wrappers._checks import require_positive, require_scene
+from aegis_gym.checks import positive_float
+from aegis_gym.wrappers._checks import require_scene
 
 CRITERIA = ("any", "displacement", "contact")
 CAUSES = ("none", "gripper", "arm", "carried_object", "support", "other")
@@ -72,7 +73,7 @@ class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         require_scene(env, "CollisionMonitorWrapper")
         if not isinstance(terminate_on_collision, (bool, np.bool_)):
             raise TypeError(f"terminate_on_collision must be a bool, got {terminate_on_collision!r}")
-        require_positive("displacement_threshold_m", displacement_threshold_m)
+        positive_float("displacement_threshold_m", displacement_threshold_m)
         if criterion not in CRITERIA:
             raise ValueError(f"criterion must be one of {list(CRITERIA)}, got {criterion!r}")
         gym.utils.RecordConstructorArgs.__init__(
@@ -148,29 +149,29 @@ class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _read_substep_contacts(self) -> bool:
         """Classify this step's substep contacts; True when the robot system touched the obstacle or its support."""
         rows = self.scene.substep_contacts()
-        if not self._obstacle:
-            return False
-        targets = {self._obstacle, self._support} - {""}
-        held = None
-        touching = False
         first_step = self._resting is None
         if first_step:
             self._resting = set()
-        owner = self.scene.geom_owner
-        for substep, geom_a, geom_b in sorted(rows.tolist()):
-            (kind_a, name_a), (kind_b, name_b) = owner(geom_a), owner(geom_b)
-            for (target, (kind, name)) in ((name_a, (kind_b, name_b)), (name_b, (kind_a, name_a))):
-                if target not in targets or name in targets:
-                    continue  # not about the obstacle, or the obstacle resting on its own support
-                if kind == "object" and held is None:
-                    held = self._held() if self._held is not None else ""
-                robot_system = kind in ROBOT_KINDS or (kind == "object" and name == held)
-                touching |= robot_system
-                pair = frozenset((target, name))
-                if first_step and substep == 0 and not robot_system:
-                    self._resting.add(pair)
-                if self._disturbance is None and pair not in self._resting:
-                    self._disturbance = (_cause(target == self._obstacle, kind, robot_system), name)
+        if not self._obstacle or len(rows) == 0:
+            return False
+        kinds, names = self.scene.geom_owners(rows[:, 1:])
+        on_target = (names == self._obstacle) | ((names == self._support) if self._support else False)
+        relevant = on_target[:, 0] ^ on_target[:, 1]  # one side is the obstacle or its pedestal, the other is not
+        if not relevant.any():  # e.g. only the obstacle resting on its pedestal
+            return False
+        held = self._held() if self._held is not None and (kinds[relevant] == "object").any() else ""
+        touching = False
+        order = np.argsort(rows[relevant, 0], kind="stable")  # earliest substep first
+        for index in np.flatnonzero(relevant)[order]:
+            side = 0 if on_target[index, 0] else 1
+            target, kind, name = str(names[index, side]), str(kinds[index, 1 - side]), str(names[index, 1 - side])
+            robot_system = kind in ROBOT_KINDS or (kind == "object" and name == held)
+            touching |= robot_system
+            pair = frozenset((target, name))
+            if first_step and rows[index, 0] == 0 and not robot_system:
+                self._resting.add(pair)
+            if self._disturbance is None and pair not in self._resting:
+                self._disturbance = (_cause(target == self._obstacle, kind, robot_system), name)
         return touching
 
     def _write(self, info: dict[str, Any], *, displacement: float, contact_now: bool, terminated: bool) -> None:

@@ -25,6 +25,7 @@ import gymnasium as gym
 import numpy as np
 
 from aegis_gym.envs.scene import CameraFrame
+from aegis_gym.errors import StackError
 from aegis_gym.geometry import Ellipsoid, fit_mvee, quat_to_matrix
 from aegis_gym.geometry.gripper import EE_OFFSET, EE_SEMI_AXES, TALL_OBJECT_SEMI_AXES
 from aegis_gym.perception.clean import DEFAULT_EPS_SCALE, DEFAULT_KEEP_FRACTION, DEFAULT_MIN_POINTS, STAGES
@@ -45,7 +46,8 @@ from aegis_gym.perception.pipeline import (
     read_only_points,
     support_cloud,
 )
-from aegis_gym.wrappers._checks import require_count, require_info, require_positive, require_scene
+from aegis_gym.checks import count, positive_float
+from aegis_gym.wrappers._checks import require_info, require_scene
 
 IDENTIFY_METHODS = ("oracle", "vlm")
 GROUND_METHODS = ("segmentation", "groundingdino")
@@ -223,9 +225,9 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if not 0.0 < float(keep_fraction) <= 1.0:
             raise ValueError(f"keep_fraction must lie in (0, 1], got {keep_fraction!r}")
         if voxel_size is not None:
-            require_positive("voxel_size (or None)", voxel_size)
-        require_positive("eps_scale", eps_scale)
-        require_count("min_points", min_points)
+            positive_float("voxel_size (or None)", voxel_size)
+        positive_float("eps_scale", eps_scale)
+        count("min_points", min_points)
         if obstacle_set not in OBSTACLE_SETS:
             raise ValueError(f"obstacle_set must be one of {list(OBSTACLE_SETS)}, got {obstacle_set!r}")
         if obstacle_set == "non_task" and ground_name != "segmentation":
@@ -638,12 +640,10 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         keywords = (tall_object_keywords,) if isinstance(tall_object_keywords, str) else tuple(tall_object_keywords)
         if not all(isinstance(k, str) and k for k in keywords):
             raise ValueError(f"tall_object_keywords must be non-empty strings, got {tall_object_keywords!r}")
-        require_count("min_points", min_points)
-        require_positive("min_semi_axis", min_semi_axis)
-        require_count("max_obstacles", max_obstacles)
-        if isinstance(clearance, bool) or not isinstance(clearance, (int, float, np.floating)) or not (
-                0.0 <= float(clearance) < np.inf):
-            raise ValueError(f"clearance must be a finite number >= 0 (m), got {clearance!r}")
+        count("min_points", min_points)
+        positive_float("min_semi_axis", min_semi_axis)
+        count("max_obstacles", max_obstacles)
+        positive_float("clearance", clearance, allow_zero=True)
         if gripper_geometry not in GRIPPER_GEOMETRIES:
             raise ValueError(f"gripper_geometry must be one of {list(GRIPPER_GEOMETRIES)}, got {gripper_geometry!r}")
         if gripper_geometry == "collision_mesh":
@@ -730,7 +730,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         try:
             return self.env.get_wrapper_attr(name)
         except AttributeError as error:
-            raise RuntimeError(
+            raise StackError(
                 f"EllipsoidFitWrapper reads the grounded clouds with env.get_wrapper_attr({name!r}), which no wrapper "
                 "inside it has: put ObstacleGroundingWrapper inside EllipsoidFitWrapper"
             ) from error
