@@ -583,6 +583,9 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             paper's proxy) or ``"collision_mesh"`` (the MVEE of the gripper's own geometry,
             ``scene.gripper_points()`` with the fingers open after reset, in the end-effector frame:
             for robosuite's Panda semi-axes ≈ (0.033, 0.088, 0.129) m, half the paper's volume).
+            Measured with aegis_wb on 64 SafeLIBERO episodes, it did not raise the scripted expert's
+            success (37 vs 39 with the paper's proxy) and let one forearm contact through: the
+            paper's larger proxy also shields the wrist. The default stays the paper's.
         clearance: metres added to every semi-axis of every obstacle ellipsoid (≥ 0). The cameras
             see an obstacle's near faces only, and the MVEE of what they see can fall short of the
             hidden ones: 98–100 % of an obstacle's mesh vertices lie inside the fitted ellipsoid

@@ -12,6 +12,5 @@ grounding:
 fit:
   protect: [gripper, carried_object, arm]
   max_obstacles: 2
-  gripper_geometry: collision_mesh   # the MVEE of the gripper's own meshes (half the paper's proxy's volume)
 cbf:
   escape: {}                  # a policy blocked for 10 steps is steered up over the obstacle (StallEscape defaults)
