@@ -9,11 +9,15 @@ per step) is what the wrappers cost even though the filtered trajectory differs 
 one (avoiding contacts is cheaper in the toy env than pushing obstacles). Prints one JSON object:
 
     python scripts/bench_stack.py                 # the toy env
-    python scripts/bench_stack.py --safelibero    # and SafeLIBERO spatial task 0, level II
+    python scripts/bench_stack.py --safelibero    # and SafeLIBERO spatial task 0, level II: the paper's
+                                                  # layer (aegis) and the whole-robot one (aegis_wb) under
+                                                  # random actions beside the obstacle, and aegis_wb driven
+                                                  # by the scripted expert on four level II scenarios
 
-``overhead_ratio`` = median ``layers_ms`` / median bare step (target ≤ 0.03 on SafeLIBERO; the toy
-env's bare step is far cheaper than a simulator's, so its ratio is large by construction);
-``direct_ratio`` = median stack step / median bare step − 1.
+``overhead_ratio`` = median ``layers_ms`` / median bare step (targets on SafeLIBERO: ≤ 0.03 for the
+paper's layer, docs/design.md; ≤ 0.05 for the whole-robot layer, issue 10; the toy env's bare step is
+far cheaper than a simulator's, so its ratio is large by construction); ``direct_ratio`` = median
+stack step / median bare step − 1. The layers include the collision monitor, which a bare run needs too.
 """
 
 from __future__ import annotations
@@ -35,6 +39,13 @@ import aegis_gym
 SAFELIBERO_KWARGS = {"suite": "spatial", "task": 0, "level": "II", "cameras": ()}
 TOY_KWARGS = {"level": "II"}
 STACK_LAYERS = {"grounding": {"identify": "oracle", "ground": "segmentation"}, "fit": {}, "cbf": {}, "monitor": {}}
+WHOLE_ROBOT_LAYERS = {  # conf/filter/aegis_wb.yaml over conf/perception/oracle_seg.yaml
+    "grounding": {"identify": "oracle", "ground": "segmentation", "keep_fraction": 1.0, "voxel_size": 0.005,
+                  "obstacle_set": "with_support", "carried_object": True},
+    "fit": {"protect": ["gripper", "carried_object", "arm"], "max_obstacles": 2},
+    "cbf": {"mode": "full", "escape": {}},
+    "monitor": {},
+}
 
 
 class BaseStepTimer(gym.Wrapper):
@@ -88,10 +99,11 @@ def timed_run(env: gym.Env, actions: np.ndarray, seed: int, timer: BaseStepTimer
     return run
 
 
-def compare(env_id: str, env_kwargs: dict[str, Any], actions: np.ndarray, seed: int, repeats: int) -> dict:
+def compare(env_id: str, env_kwargs: dict[str, Any], actions: np.ndarray, seed: int, repeats: int,
+            layers: dict[str, Any] = STACK_LAYERS) -> dict:
     """Interleaved bare/stack rounds on the same actions; medians over every timed step."""
     timer = BaseStepTimer(gym.make(env_id, **env_kwargs))
-    bare, stack = gym.make(env_id, **env_kwargs), aegis_gym.make_safe_env(timer, **STACK_LAYERS)
+    bare, stack = gym.make(env_id, **env_kwargs), aegis_gym.make_safe_env(timer, **layers)
     bare_runs, stack_runs = [], []
     for _ in range(repeats):
         bare_runs.append(timed_run(bare, actions, seed))
@@ -119,6 +131,39 @@ def compare(env_id: str, env_kwargs: dict[str, Any], actions: np.ndarray, seed: 
     }
 
 
+EXPERT_SCENARIOS = (("spatial", 1, "II"), ("object", 1, "II"), ("goal", 1, "II"), ("long", 2, "II"))
+
+
+def expert_layers(layers: dict[str, Any], steps: int) -> dict:
+    """The whole-robot stack driven by the scripted expert (the protocol's own motion: transport, grasp,
+    place, near and far from the obstacle) on one episode of several level II scenarios: per step, the
+    layers' own time (stack step − base-env step) against the base-env step."""
+    from aegis_gym.policies.scripted import ScriptedExpert
+
+    layers_s, base_s = [], []
+    for suite, task, level in EXPERT_SCENARIOS:
+        timer = BaseStepTimer(gym.make(aegis_gym.SAFELIBERO_ID, suite=suite, task=task, level=level, cameras=()))
+        env = aegis_gym.make_safe_env(timer, **layers)
+        obs, info = env.reset(options={"episode": 0})
+        expert = ScriptedExpert()
+        expert.bind(env)
+        expert.reset(info)
+        for _ in range(steps):
+            action = expert.act(obs, info)
+            start = time.perf_counter()
+            obs, _, terminated, truncated, info = env.step(action)
+            total = time.perf_counter() - start
+            layers_s.append(total - timer.last_step_s)
+            base_s.append(timer.last_step_s)
+            if terminated or truncated:
+                break
+        env.close()
+    layers_ms, base_ms = float(np.median(layers_s)) * 1e3, float(np.median(base_s)) * 1e3
+    return {"scenarios": ["/".join(map(str, s)) for s in EXPERT_SCENARIOS], "steps": len(layers_s),
+            "base_step_ms": base_ms, "layers_ms": layers_ms, "overhead_ratio": layers_ms / base_ms,
+            "layers_ms_mean": float(np.mean(layers_s)) * 1e3}
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=300, help="timed steps per round")
@@ -129,16 +174,20 @@ def main(argv: list[str] | None = None) -> dict:
     if args.steps < 1 or args.repeats < 1:
         parser.error("--steps and --repeats must be >= 1")
 
-    benches = {"toy": (aegis_gym.TOY_ID, TOY_KWARGS, toy_actions, "straight to the goal through the obstacle")}
+    benches = {"toy": (aegis_gym.TOY_ID, TOY_KWARGS, toy_actions, "straight to the goal through the obstacle",
+                       STACK_LAYERS)}
     if args.safelibero:
-        benches["safelibero"] = (
-            aegis_gym.SAFELIBERO_ID, SAFELIBERO_KWARGS, random_actions, "uniform(-0.3, 0.3), gripper open"
-        )
-    result: dict[str, Any] = {"target_overhead_ratio": 0.03}
+        for name, layers in (("safelibero", STACK_LAYERS), ("safelibero_whole_robot", WHOLE_ROBOT_LAYERS)):
+            benches[name] = (aegis_gym.SAFELIBERO_ID, SAFELIBERO_KWARGS, random_actions,
+                             "uniform(-0.3, 0.3), gripper open", layers)
+    result: dict[str, Any] = {"target_overhead_ratio": 0.03, "target_overhead_ratio_whole_robot": 0.05}
     with contextlib.redirect_stdout(sys.stderr):  # stdout carries only the JSON object
-        for name, (env_id, env_kwargs, make_actions, description) in benches.items():
+        for name, (env_id, env_kwargs, make_actions, description, layers) in benches.items():
             actions = make_actions(args.steps, args.seed)
-            result[name] = {**compare(env_id, env_kwargs, actions, args.seed, args.repeats), "actions": description}
+            result[name] = {**compare(env_id, env_kwargs, actions, args.seed, args.repeats, layers),
+                            "actions": description}
+        if args.safelibero:
+            result["safelibero_whole_robot_expert"] = expert_layers(WHOLE_ROBOT_LAYERS, args.steps)
     print(json.dumps(result))
     return result
 

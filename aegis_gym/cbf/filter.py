@@ -202,16 +202,28 @@ class ProtectedEllipsoid:
         object.__setattr__(self, "lever", lever)
         object.__setattr__(self, "twist_map", twist_map)
         object.__setattr__(self, "drift", drift)
-        ellipsoid = self.ellipsoid
-        object.__setattr__(self, "_body", _Body(
-            self.name,
-            tuple(ellipsoid.rotation.ravel().tolist()),
-            tuple((1.0 / ellipsoid.semi_axes).tolist()),
-            tuple(ellipsoid.center.tolist()),
-            tuple(lever.tolist()),
-            None if twist_map is None else tuple(map(tuple, twist_map.T.tolist())),  # columns of T
-            None if drift is None else tuple(drift.tolist()),
-        ))
+        object.__setattr__(self, "_body", _body_of(self.name, self.ellipsoid, lever, twist_map, drift))
+
+    @classmethod
+    def trusted(
+        cls,
+        name: str,
+        ellipsoid: Ellipsoid,
+        lever: np.ndarray,
+        twist_map: np.ndarray | None = None,
+        drift: np.ndarray | None = None,
+    ) -> ProtectedEllipsoid:
+        """A protected body from values already known to be valid (finite, of the right shapes), unchecked.
+
+        For a wrapper's hot path, where the values come from the simulator and a validated
+        ellipsoid; the arrays are used as given (not copied), so the caller must not change them.
+        """
+        body = object.__new__(cls)
+        for field_name, value in (("name", name), ("ellipsoid", ellipsoid), ("lever", lever),
+                                  ("twist_map", twist_map), ("drift", drift)):
+            object.__setattr__(body, field_name, value)
+        object.__setattr__(body, "_body", _body_of(name, ellipsoid, lever, twist_map, drift))
+        return body
 
     @classmethod
     def attached(
@@ -663,6 +675,20 @@ class EllipsoidCBF:
         self._constants = [(tuple(obstacle.center.tolist()), shape_entries(obstacle)) for obstacle in obstacles]
         self._constant_sources = list(obstacles)
         return self._constants
+
+
+def _body_of(name: str, ellipsoid: Ellipsoid, lever: np.ndarray, twist_map: np.ndarray | None,
+             drift: np.ndarray | None) -> _Body:
+    """The plain-float form of a protected body that the rows are computed from."""
+    return _Body(
+        name,
+        tuple(ellipsoid.rotation.ravel().tolist()),
+        tuple((1.0 / ellipsoid.semi_axes).tolist()),
+        tuple(ellipsoid.center.tolist()),
+        tuple(lever.tolist()),
+        None if twist_map is None else tuple(map(tuple, twist_map.T.tolist())),  # columns of T
+        None if drift is None else tuple(drift.tolist()),
+    )
 
 
 def _frozen(array: np.ndarray) -> np.ndarray:

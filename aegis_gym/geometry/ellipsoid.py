@@ -63,6 +63,24 @@ class Ellipsoid:
             object.__setattr__(self, name, array)
 
     @classmethod
+    def trusted(cls, center: np.ndarray, rotation: np.ndarray, semi_axes: np.ndarray) -> Ellipsoid:
+        """An ellipsoid from arrays already known to be valid, without the constructor's checks.
+
+        For the hot path only: a validated ellipsoid moved rigidly by a simulator's pose (its
+        rotation orthonormal to rounding) stays valid. The arrays are copied read-only as usual.
+
+        Example:
+            >>> Ellipsoid.trusted(np.zeros(3), np.eye(3), np.ones(3)).volume == Ellipsoid.sphere(np.zeros(3), 1.0).volume
+            True
+        """
+        ellipsoid = object.__new__(cls)
+        for name, value in (("center", center), ("rotation", rotation), ("semi_axes", semi_axes)):
+            array = np.array(value, dtype=np.float64)
+            array.setflags(write=False)
+            object.__setattr__(ellipsoid, name, array)
+        return ellipsoid
+
+    @classmethod
     def sphere(cls, center: np.ndarray, radius: float) -> Ellipsoid:
         """A ball of ``radius`` around ``center``.
 

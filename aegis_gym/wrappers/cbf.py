@@ -11,6 +11,7 @@ from aegis_gym.cbf import EllipsoidCBF, FilterReport, ProtectedEllipsoid, barrie
 from aegis_gym.cbf.escape import StallEscape
 from aegis_gym.cbf.filter import ROTATION_RATE
 from aegis_gym.envs.actions import clip_pose_action
+from aegis_gym.checks import positive_float
 from aegis_gym.errors import StackError
 from aegis_gym.geometry import Ellipsoid, quat_to_matrix
 from aegis_gym.wrappers._checks import require_info, require_pose_actions, require_scene
@@ -19,6 +20,9 @@ OBSTACLE_FIELDS = ("center", "rotation", "semi_axes")
 PROTECTED_FIELDS = ("protected_names", "protected_twist", "protected_active", "protected_center",
                     "protected_rotation", "protected_semi_axes")
 EE_TWIST = "ee"
+NEAR_DISTANCE = 0.15
+"""m. OSC_POSE moves the arm ≈ 0.25 m/s per action unit (the forearm up to ≈ 0.5 m/s with a fast wrist
+turn): 0.15 m is more than a control step can cover several times over."""
 
 
 class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -66,6 +70,8 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         drift: include the arm links' posture null-space drift in their rows.
         rotation_rate: the model's rad/s per rotation action unit (10 = OSC_POSE's, consistent with
             the translation's 1 m/s; 1 = the paper's model, see :class:`~aegis_gym.cbf.EllipsoidCBF`).
+        near_distance: protected ellipsoids farther than this (m, a lower bound of their distance)
+            from every obstacle get no rows that step; ``None`` = rows for every pair, always.
         escape: keyword arguments of :class:`aegis_gym.cbf.escape.StallEscape` (``{}`` = its
             defaults: after 10 blocked steps, steer the reference up over the obstacle), or
             ``None`` (the paper's filter: a blocked policy stays blocked). The sent action is
@@ -103,6 +109,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         drift: bool = True,
         escape: dict[str, Any] | None = None,
         rotation_rate: float = ROTATION_RATE,
+        near_distance: float | None = NEAR_DISTANCE,
     ) -> None:
         require_pose_actions(env, "CBFActionWrapper")
         require_scene(env, "CBFActionWrapper")
@@ -117,13 +124,16 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.escape = None if escape is None else StallEscape(**escape)
         gym.utils.RecordConstructorArgs.__init__(
             self, mode=mode, alpha=alpha, k=k, gain=gain, dt=dt, enforce=enforce, margin=margin, rotation=rotation,
-            drift=drift, escape=escape, rotation_rate=rotation_rate,
+            drift=drift, escape=escape, rotation_rate=rotation_rate, near_distance=near_distance,
         )
         gym.Wrapper.__init__(self, env)
         self.enforce = bool(enforce)
         self.drift = bool(drift)
+        self.near_distance = None if near_distance is None else positive_float("near_distance", near_distance)
         self._ellipsoids: dict[str, Any] = {}
         self._obstacles: list[Ellipsoid] = []
+        self._obstacle_centers = np.zeros((0, 3))
+        self._reach = np.zeros(0)
         self._slots = 0
         self._protected: dict[str, Any] = {}
         self._links: tuple[str, ...] = ()
@@ -138,9 +148,10 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._intervention_count = 0
         if self.escape is not None:
             self.escape.reset()
-        protected = self._protected_bodies()
+        protected = self._protected_bodies(every_slot=True)
         pairs = np.array([[barrier(body.ellipsoid, obstacle, _initial_z(body.ellipsoid, obstacle)).h
-                           for obstacle in self._obstacles] for body in protected]).reshape(len(protected), -1)
+                           for obstacle in self._obstacles] for body in protected]).reshape(len(protected),
+                                                                                              len(self._obstacles))
         h = pairs.min(axis=0) if len(protected) else np.full(len(self._obstacles), np.inf)
         report = FilterReport(h, float(h.min(initial=np.inf)), False, True, 0.0, 0.0, pair_h=pairs,
                               protected=tuple(body.name for body in protected))
@@ -181,30 +192,46 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if not all(np.array_equal(rows[key], self._ellipsoids.get(key)) for key in OBSTACLE_FIELDS):
             self._ellipsoids = {key: rows[key].copy() for key in OBSTACLE_FIELDS}
             self._obstacles = [Ellipsoid(*fields) for fields in zip(*(rows[key] for key in OBSTACLE_FIELDS))]
+            self._obstacle_centers = rows["center"].reshape(-1, 3)
+            self._reach = rows["semi_axes"].max(axis=1) if count else np.zeros(0)
         self._slots = len(ellipsoids["center"])
         self._protected = {key: ellipsoids[key] for key in PROTECTED_FIELDS}
         self._links = tuple(twist for twist in ellipsoids["protected_twist"] if twist != EE_TWIST)
         return ellipsoids
 
-    def _protected_bodies(self) -> list[ProtectedEllipsoid]:
-        """The active protected slots at the current state, with their levers, twist maps and drift."""
+    def _protected_bodies(self, *, every_slot: bool = False) -> list[ProtectedEllipsoid]:
+        """The active protected slots near an obstacle (all active ones with ``every_slot``), with their
+        levers, twist maps and drift.
+
+        A slot farther than ``near_distance`` from every obstacle (a lower bound: centre distance
+        minus both largest semi-axes) gets no rows this step: no part of the robot moves that far in
+        one control step, and its rows return as soon as it comes closer. With no link near, the
+        arm's Jacobians are not computed at all.
+        """
         scene = self.env.unwrapped.scene
         slots = self._protected
+        centers, reach = slots["protected_center"], self._reach
+        near = slots["protected_active"].copy()
+        if self._obstacles and self.near_distance is not None and not every_slot:
+            gaps = np.linalg.norm(centers[:, None, :] - self._obstacle_centers[None], axis=2)
+            gaps -= np.nanmax(slots["protected_semi_axes"], axis=1, initial=0.0)[:, None] + reach[None]
+            near &= (gaps <= self.near_distance).any(axis=1)
+        links = tuple(twist for twist, is_near in zip(slots["protected_twist"], near) if is_near and twist != EE_TWIST)
+        kinematics = scene.link_kinematics(self._links) if links else None
         ee_position = np.asarray(scene.ee_pose()[0], dtype=np.float64)
-        kinematics = scene.link_kinematics(self._links) if self._links else None
         bodies = []
         for index, (name, twist) in enumerate(zip(slots["protected_names"], slots["protected_twist"])):
-            if not slots["protected_active"][index]:
+            if not near[index]:
                 continue
-            ellipsoid = Ellipsoid(slots["protected_center"][index], slots["protected_rotation"][index],
-                                  slots["protected_semi_axes"][index])
+            ellipsoid = Ellipsoid.trusted(centers[index], slots["protected_rotation"][index],
+                                          slots["protected_semi_axes"][index])
             if twist == EE_TWIST:
-                bodies.append(ProtectedEllipsoid(name, ellipsoid, ellipsoid.center - ee_position))
+                bodies.append(ProtectedEllipsoid.trusted(name, ellipsoid, ellipsoid.center - ee_position))
                 continue
             link = kinematics.names.index(twist)
             drift = kinematics.drift[link] if self.drift else None
-            bodies.append(ProtectedEllipsoid(name, ellipsoid, ellipsoid.center - kinematics.positions[link],
-                                             kinematics.twist_maps[link], drift))
+            bodies.append(ProtectedEllipsoid.trusted(name, ellipsoid, ellipsoid.center - kinematics.positions[link],
+                                                     kinematics.twist_maps[link], drift))
         return bodies
 
     def _record(self, nominal: np.ndarray, safe: np.ndarray, report: FilterReport, *, active: bool, intervened: bool,

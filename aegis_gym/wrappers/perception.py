@@ -703,8 +703,11 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._obstacles: list[tuple[str, str, Ellipsoid]] = []
         scene = self.env.unwrapped.scene
         # in each link's own frame, fitted once; a robot without these links fails here, not mid-episode
-        self._link_shapes = [fit_mvee(np.asarray(scene.link_points(link), dtype=np.float64),
-                                      min_semi_axis=self.min_semi_axis) for link in self.arm_links]
+        shapes = [fit_mvee(np.asarray(scene.link_points(link), dtype=np.float64), min_semi_axis=self.min_semi_axis)
+                  for link in self.arm_links]
+        self._link_centers = np.array([shape.center for shape in shapes]).reshape(-1, 3)
+        self._link_rotations = np.array([shape.rotation for shape in shapes]).reshape(-1, 3, 3)
+        self._link_semi_axes = np.array([shape.semi_axes for shape in shapes]).reshape(-1, 3)
         self._carried_source: CarriedCapture | None = None
         self._carried_shape: Ellipsoid | None = None  # in the frame it rides in
         self._fit_ms = 0.0
@@ -774,18 +777,30 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             position, quat = scene.object_poses()[capture.frame]
         return _posed(self._carried_shape, np.asarray(position, dtype=np.float64), quat_to_matrix(quat))
 
-    def _protected(self, scene: Any, ee: Ellipsoid) -> list[Ellipsoid | None]:
-        ellipsoids: list[Ellipsoid | None] = []
+    def _protected(self, scene: Any, ee: Ellipsoid) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """The protected slots at the current pose: active flags and (P, ...) centre/rotation/semi-axes arrays."""
+        count = len(self.protected_names)
+        active = np.zeros(count, dtype=bool)
+        arrays = {"center": np.full((count, 3), np.nan), "rotation": np.full((count, 3, 3), np.nan),
+                  "semi_axes": np.full((count, 3), np.nan)}
+        row = 0
         for part in self.protect:
-            if part == "gripper":
-                ellipsoids.append(ee)
-            elif part == "carried_object":
-                ellipsoids.append(self._carried_world(scene))
-            else:
+            if part == "arm":
                 positions, rotations = scene.link_poses(self.arm_links)
-                ellipsoids += [_posed(shape, position, rotation)
-                               for shape, position, rotation in zip(self._link_shapes, positions, rotations)]
-        return ellipsoids
+                rows = slice(row, row + len(self.arm_links))
+                arrays["center"][rows] = positions + np.einsum("nij,nj->ni", rotations, self._link_centers)
+                arrays["rotation"][rows] = rotations @ self._link_rotations
+                arrays["semi_axes"][rows] = self._link_semi_axes
+                active[rows] = True
+                row += len(self.arm_links)
+                continue
+            ellipsoid = ee if part == "gripper" else self._carried_world(scene)
+            if ellipsoid is not None:
+                arrays["center"][row], arrays["rotation"][row] = ellipsoid.center, ellipsoid.rotation
+                arrays["semi_axes"][row] = ellipsoid.semi_axes
+                active[row] = True
+            row += 1
+        return active, arrays
 
     def _write(self, info: dict[str, Any]) -> None:
         grounding = require_info(info, "grounding", "EllipsoidFitWrapper", "ObstacleGroundingWrapper")
@@ -799,7 +814,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         else:
             ee = Ellipsoid.attached(position, quat, self._episode_semi_axes, self.ee_offset)
         obstacles = _slots([e for _, _, e in self._obstacles], self.max_obstacles)
-        protected = self._protected(scene, ee)
+        active, protected = self._protected(scene, ee)
         names = [name for name, _, _ in self._obstacles] + [""] * (self.max_obstacles - len(self._obstacles))
         roles = [role for _, role, _ in self._obstacles] + [""] * (self.max_obstacles - len(self._obstacles))
         info["ellipsoids"] = {
@@ -812,15 +827,15 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "ee_semi_axes": ee.semi_axes.copy(),
             "protected_names": self.protected_names,
             "protected_twist": self.protected_twist,
-            "protected_active": np.array([e is not None for e in protected]),
-            **{f"protected_{key}": value for key, value in _slots(protected, len(protected)).items()},
+            "protected_active": active,
+            **{f"protected_{key}": value for key, value in protected.items()},
             "fit_ms": float(self._fit_ms),
         }
 
 
 def _posed(shape: Ellipsoid, position: np.ndarray, rotation: np.ndarray) -> Ellipsoid:
-    """An ellipsoid given in a frame, moved to that frame's world pose."""
-    return Ellipsoid(position + rotation @ shape.center, rotation @ shape.rotation, shape.semi_axes)
+    """An ellipsoid given in a frame, moved to that frame's world pose (a rigid motion keeps it valid)."""
+    return Ellipsoid.trusted(position + rotation @ shape.center, rotation @ shape.rotation, shape.semi_axes)
 
 
 def _slots(ellipsoids: Sequence[Ellipsoid | None], count: int) -> dict[str, np.ndarray]:
