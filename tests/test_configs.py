@@ -161,9 +161,10 @@ def test_help_lists_groups_and_presets():
 
 
 def _flat(tree: dict, prefix: str = "") -> dict:
+    """Dotted leaf keys; an empty dict is a leaf value (``escape: {}`` sets the escape's defaults)."""
     out = {}
     for key, value in tree.items():
-        out |= _flat(value, f"{prefix}{key}.") if isinstance(value, dict) else {f"{prefix}{key}": value}
+        out |= _flat(value, f"{prefix}{key}.") if isinstance(value, dict) and value else {f"{prefix}{key}": value}
     return out
 
 

@@ -22,4 +22,6 @@ cbf:                          # CBFActionWrapper
   rotation: keep              # translational mode: keep (applied and certified) | zero (the authors' code)
   rotation_rate: 10.0         # model rad/s per rotation unit: 10 = OSC_POSE (0.5 rad per 0.05 s step); 1 = the paper's model
   drift: true                 # arm rows include the posture null-space drift
+  escape: null                # null: the paper's (a blocked policy stays blocked) | {} : StallEscape defaults (aegis_wb)
+  near_distance: 0.15         # m: protected ellipsoids farther than this from every obstacle get no rows that step
   enforce: true               # false: record h and the would-be correction, apply the nominal action
