@@ -5,7 +5,8 @@ grounding:                    # merged over perception.grounding (ObstacleGround
   obstacle_set: identified    # identified | with_support (+ its pedestal) | non_task (every non-task object; segmentation only)
   carried_object: false       # ground what the gripper holds when a grasp closes
 fit:                          # EllipsoidFitWrapper
-  protect: [gripper]          # any of gripper, carried_object, arm (robot0_link4..7)
+  protect: [gripper]          # any of gripper, carried_object, arm
+  arm_links: [robot0_link4, robot0_link5, robot0_link6, robot0_link7]   # the links `arm` protects
   max_obstacles: 1            # obstacle slots (with_support needs 2)
   gripper_geometry: paper     # paper: ee_semi_axes at ee_offset | collision_mesh: the MVEE of the gripper's meshes
   clearance: 0.0              # m added to every obstacle semi-axis (the cameras see the near faces only)
