@@ -1,4 +1,4 @@
-"""Cleaning an obstacle's fused point cloud (DESIGN.md §6), one pure function per stage.
+"""Cleaning an obstacle's fused point cloud (docs/perception.md), one pure function per stage.
 
 The chain :func:`clean_cloud` applies: workspace bounds → optional voxel downsample → keep the
 ``keep_fraction`` (80 %) of points nearest the centroid → DBSCAN, keep the most populous cluster.

@@ -185,7 +185,7 @@ def preferred_names_for_suite(preferred: Mapping[str, Sequence[str]], suite: str
 
 
 def build_prompt(instruction: str, preferred_names: Sequence[str] = ()) -> str:
-    """The identification prompt (DESIGN.md §6) for ``instruction``.
+    """The identification prompt (the paper's, see docs/perception.md) for ``instruction``.
 
     Example:
         >>> "preferably one of: red mug, blue moka pot" in build_prompt("put the bowl", ["red mug", "blue moka pot"])
