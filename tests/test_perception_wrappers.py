@@ -362,3 +362,52 @@ def test_the_collision_mesh_gripper_encloses_the_grippers_points_and_follows_the
         _, _, _, _, info = env.step(np.array([0.3, -0.2, 0.1, 0.2, 0.0, 0.1, -1.0]))
     with pytest.raises(ValueError, match="gripper_geometry must be one of"):
         EllipsoidFitWrapper(ObstacleGroundingWrapper(gym.make(aegis_gym.TOY_ID)), gripper_geometry="mesh")
+
+
+class GraspingToy:
+    """Builds toy envs whose gripper closes on "obstacle_0" (fingers stop 8 mm apart) and whose
+    held-object geometry is ``points``: the carried-object path without a simulator."""
+
+    @staticmethod
+    def make(points: np.ndarray) -> gym.Env:
+        from aegis_gym.envs.toy import ToyEllipsoidEnv
+
+        class Toy(ToyEllipsoidEnv):
+            def step(self, action):
+                obs, reward, terminated, truncated, info = super().step(action)
+                if action[6] > 0:
+                    self._gripper = np.array([0.004, -0.004])
+                    obs["robot0_gripper_qpos"] = self._gripper.copy()
+                return obs, reward, terminated, truncated, info
+
+            def held_object(self):
+                return "obstacle_0" if self._gripper[0] < 0.01 else ""
+
+            def object_points(self, name):
+                return points
+
+        return Toy(level="II")
+
+
+@pytest.mark.parametrize(("count", "status"), [(3, "too_few_points"), (40, "held")])
+def test_a_grasp_captures_the_held_objects_geometry_or_reports_too_few_points(count, status):
+    rng = np.random.default_rng(0)
+    points = rng.normal(scale=0.02, size=(count, 3)) + [0.1, 0.0, 0.1]
+    env = EllipsoidFitWrapper(ObstacleGroundingWrapper(GraspingToy.make(points), carried_object=True),
+                              protect=("gripper", "carried_object"))
+    _, info = env.reset(seed=0)
+    assert info["grounding"]["carried"] == {"status": "none", "name": "", "n_points": 0, "since_step": -1, "reason": ""}
+    close = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+    for _ in range(4):  # closing, then the fingers stand still: the grasp is detected
+        _, _, _, _, info = env.step(close)
+    carried = info["grounding"]["carried"]
+    assert (carried["status"], carried["name"], carried["n_points"]) == (status, "obstacle_0", count)
+    assert info["ellipsoids"]["protected_active"].tolist() == [True, status == "held"]
+    if status == "held":
+        from aegis_gym.geometry import Ellipsoid
+
+        slot = info["ellipsoids"]
+        held = Ellipsoid(slot["protected_center"][1], slot["protected_rotation"][1], slot["protected_semi_axes"][1])
+        assert held.contains(points + 1e-9 * (held.center - points)).all()  # the geometry is enclosed
+    _, _, _, _, info = env.step(-close)  # opening releases it
+    assert info["grounding"]["carried"]["status"] == "none" and not info["ellipsoids"]["protected_active"][1]
