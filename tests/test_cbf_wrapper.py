@@ -248,3 +248,19 @@ def test_obstacles_are_rebuilt_only_when_the_fit_changes():
     env.step(np.zeros(7))
     assert env._obstacles[0] is first  # same values: the filter's per-obstacle cache stays valid
     assert isinstance(first, Ellipsoid)
+
+
+def test_bodies_beyond_near_distance_get_no_rows_and_report_a_lower_bound_of_their_distance():
+    pruned = CBFActionWrapper(TrueEllipsoids(EchoToy(level="II")), near_distance=0.01)
+    full = CBFActionWrapper(TrueEllipsoids(EchoToy(level="II")), near_distance=None)
+    pruned.reset(seed=0)
+    full.reset(seed=0)
+    action = pruned.unwrapped.nominal_action()
+    _, _, _, _, near_info = pruned.step(action)
+    _, _, _, _, full_info = full.step(action)
+    h_lower, h_true = near_info["cbf"]["h"][0], full_info["cbf"]["h"][0]
+    assert 0.01 < h_lower <= h_true  # far at the start: the pruned wrapper reports the lower bound
+    assert near_info["cbf"]["rows_used"] == 0 and not near_info["cbf"]["intervened"]
+    assert near_info["cbf"]["h_min"] == h_lower and np.isfinite(near_info["cbf"]["h_pairs"]).all()
+    with pytest.raises(ValueError, match="near_distance must be a finite number > 0"):
+        CBFActionWrapper(TrueEllipsoids(EchoToy()), near_distance=0.0)

@@ -134,6 +134,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._obstacles: list[Ellipsoid] = []
         self._obstacle_centers = np.zeros((0, 3))
         self._reach = np.zeros(0)
+        self._far_gaps: np.ndarray | None = None
         self._slots = 0
         self._protected: dict[str, Any] = {}
         self._links: tuple[str, ...] = ()
@@ -169,6 +170,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if active:
             safe, report = self.filter.filter_protected(reference, self._protected_bodies(), self._obstacles)
         else:
+            self._far_gaps = None
             safe, report = self.filter.filter_protected(reference, (), ())
         if self.escape is not None:
             self.escape.update(nominal, safe, intervened=report.intervened)
@@ -212,10 +214,14 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         slots = self._protected
         centers, reach = slots["protected_center"], self._reach
         near = slots["protected_active"].copy()
+        self._far_gaps = None
         if self._obstacles and self.near_distance is not None and not every_slot:
             gaps = np.linalg.norm(centers[:, None, :] - self._obstacle_centers[None], axis=2)
             gaps -= np.nanmax(slots["protected_semi_axes"], axis=1, initial=0.0)[:, None] + reach[None]
-            near &= (gaps <= self.near_distance).any(axis=1)
+            far = near & ~(gaps <= self.near_distance).any(axis=1)
+            near &= ~far
+            if far.any():  # what the record reports for them: a lower bound of h, above near_distance
+                self._far_gaps = np.where(far[:, None], gaps, np.inf)
         links = tuple(twist for twist, is_near in zip(slots["protected_twist"], near) if is_near and twist != EE_TWIST)
         kinematics = scene.link_kinematics(self._links) if links else None
         ee_position = np.asarray(scene.ee_pose()[0], dtype=np.float64)
@@ -243,9 +249,13 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         rows = [names.index(name) for name in report.protected]
         if rows and report.pair_h.size:
             pairs[rows, : report.pair_h.shape[1]] = report.pair_h
+        if self._far_gaps is not None:  # bodies beyond near_distance: their distance's lower bound
+            gaps = self._far_gaps
+            pairs[:, : gaps.shape[1]] = np.minimum(pairs[:, : gaps.shape[1]], gaps)
+            h[: gaps.shape[1]] = np.minimum(h[: gaps.shape[1]], gaps.min(axis=0))
         return {
             "h": h,
-            "h_min": float(report.h_min),
+            "h_min": float(h.min(initial=np.inf)),
             "h_pairs": pairs,
             "binding": report.binding[0][0] if report.binding else "",
             "intervened": intervened,
