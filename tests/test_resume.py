@@ -66,6 +66,16 @@ def test_widening_the_selection_runs_only_the_new_episodes(tmp_path):
         ("II", 0), ("II", 1), ("I", 0), ("I", 1), ("I", 2), ("I", 3), ("II", 2), ("II", 3)]
 
 
+def test_a_narrower_selection_says_the_table_still_counts_the_earlier_episodes(tmp_path, capsys):
+    run(toy_config(tmp_path, "policy=zero", "env.episodes=0:3"))
+    assert "outside the selection" not in capsys.readouterr().err
+    summary = run(toy_config(tmp_path, "policy=zero", "env.episodes=[2]"))
+    err = capsys.readouterr().err
+    assert "1 episodes selected, 1 already in" in err
+    assert "the table also counts 2 earlier episodes of this directory outside the selection" in err
+    assert summary["totals"]["episodes"] == 3
+
+
 def test_errors_are_retried_on_resume_unless_told_not_to(tmp_path):
     flaky = ["policy=zero", "policy._target_=test_pipeline.FlakyPolicy", "policy.name=flaky"]
     FlakyPolicy.failing = {0, 2}

@@ -118,10 +118,15 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     episodes_path = run_dir / EPISODES_FILE
     previous = latest_by_key(read_jsonl(episodes_path))
     pending = pending_items(plan, method, previous, retry_errors=settings.retry_errors)
-    finished = {item_key(item, method) for item in plan} - {item_key(item, method) for item in pending}
+    selected = {item_key(item, method) for item in plan}
+    finished = selected - {item_key(item, method) for item in pending}
     done = [r for r in previous if record_key(r) in finished]
     print(f"aegis_gym: {len(plan)} episodes selected, {len(done)} already in {run_dir}, {len(pending)} to run",
           file=sys.stderr)
+    outside = sum(record_key(r) not in selected for r in previous)
+    if outside:
+        print(f"aegis_gym: the table also counts {outside} earlier episodes of this directory outside the "
+              f"selection; set hydra.run.dir (or run_dir) to a new directory to leave them out", file=sys.stderr)
     if settings.output.video and video_support() is not None:
         warnings.warn(video_support(), stacklevel=2)
     logger = build_logger(settings)
