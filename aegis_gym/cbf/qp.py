@@ -137,7 +137,7 @@ def solve_rows(
     tangent_norms: list[float],
     bounds: list[float],
     max_virtual_rate: float,
-) -> tuple[list[float], list[float], str, int, str]:
+) -> tuple[list[float], list[float], str, int, str, list[bool]]:
     """:func:`solve_cbf_qp` on unchecked plain lists (the filter's hot path).
 
     Returns:
