@@ -86,7 +86,7 @@ def flip_intrinsics_vertically(intrinsics: np.ndarray, height: int) -> np.ndarra
 
     Example:
         >>> K = intrinsics_from_fovy(90.0, 4, 6)
-        >>> flip_intrinsics_vertically(K, 4)[1].tolist()
+        >>> flip_intrinsics_vertically(K, 4)[1].round(9).tolist()
         [0.0, -2.0, 1.5]
     """
     intrinsics = _check_matrix(intrinsics, (3, 3), "intrinsics")

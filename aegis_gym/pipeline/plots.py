@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -19,6 +20,11 @@ DISPLACEMENT_THRESHOLD_M = 1e-3
 
 
 def _pyplot():
+    # matplotlib logs "generated new fontManager" at INFO the first time it runs on a machine, and the
+    # main job's logging (Hydra's) prints INFO on stdout: keep its notices to warnings
+    logger = logging.getLogger("matplotlib")
+    if logger.level == logging.NOTSET:
+        logger.setLevel(logging.WARNING)
     import matplotlib
 
     matplotlib.use("Agg")
