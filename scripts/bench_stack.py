@@ -27,25 +27,22 @@ import contextlib
 import json
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 import aegis_gym
+from aegis_gym.pipeline.build import safety_layers
 
 # No observation cameras: the cheapest bare step (state only), so the ratio is the strictest. The
 # grounding renders its own depth frames once per episode through the scene interface.
+ROOT = Path(__file__).resolve().parents[1]
 SAFELIBERO_KWARGS = {"suite": "spatial", "task": 0, "level": "II", "cameras": ()}
 TOY_KWARGS = {"level": "II"}
 STACK_LAYERS = {"grounding": {"identify": "oracle", "ground": "segmentation"}, "fit": {}, "cbf": {}, "monitor": {}}
-WHOLE_ROBOT_LAYERS = {  # conf/filter/aegis_wb.yaml over conf/perception/oracle_seg.yaml
-    "grounding": {"identify": "oracle", "ground": "segmentation", "keep_fraction": 1.0, "voxel_size": 0.005,
-                  "obstacle_set": "with_support", "carried_object": True},
-    "fit": {"protect": ["gripper", "carried_object", "arm"], "max_obstacles": 2},
-    "cbf": {"mode": "full", "escape": {}},
-    "monitor": {},
-}
+WHOLE_ROBOT_LAYERS = {**safety_layers(ROOT / "conf", "aegis_wb"), "monitor": {}}  # what +filter=aegis_wb runs
 
 
 class BaseStepTimer(gym.Wrapper):

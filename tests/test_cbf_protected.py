@@ -217,6 +217,28 @@ def test_report_pairs_h_per_obstacle_and_bookkeeping() -> None:
     assert report.intervened == bool(report.binding) and report.intervened == (report.solver != "none")
 
 
+def test_a_pair_mask_gives_rows_only_to_the_kept_pairs() -> None:
+    bodies, _ = random_bodies(3)
+    obstacles = [near_obstacle(bodies[0].ellipsoid), near_obstacle(bodies[2].ellipsoid)]
+    action = np.array([0.5, -0.5, 0.2, 0.1, 0.0, -0.1, 1.0])
+    full_safe, full = EllipsoidCBF().filter_protected(action, bodies, obstacles)
+    same_safe, same = EllipsoidCBF().filter_protected(action, bodies, obstacles, np.ones((3, 2), dtype=bool))
+    np.testing.assert_array_equal(same_safe, full_safe)
+    np.testing.assert_array_equal(same.pair_h, full.pair_h)
+    mask = np.array([[True, True], [True, False], [False, True]])
+    _, masked = EllipsoidCBF().filter_protected(action, bodies, obstacles, mask)
+    np.testing.assert_array_equal(masked.pair_h[mask], full.pair_h[mask])  # same first virtual states
+    assert np.all(masked.pair_h[~mask] == np.inf)
+    np.testing.assert_array_equal(masked.h, np.where(mask, full.pair_h, np.inf).min(axis=0))
+    assert all(mask[masked.protected.index(name), index] for name, index in masked.binding)
+    nothing_safe, nothing = EllipsoidCBF().filter_protected(action, bodies, obstacles, np.zeros((3, 2), dtype=bool))
+    np.testing.assert_array_equal(nothing_safe, action)
+    assert not nothing.intervened and nothing.h_min == np.inf and nothing.pair_h.shape == (3, 2)
+    for bad in (np.ones((2, 2), dtype=bool), np.ones((3, 2))):
+        with pytest.raises(ValueError, match=r"pairs must be a bool array of shape \(3, 2\)"):
+            EllipsoidCBF().filter_protected(action, bodies, obstacles, bad)
+
+
 def test_pair_states_survive_a_new_body_and_reset_when_the_obstacles_change() -> None:
     cbf = EllipsoidCBF()
     frames = [frame_pose(), frame_pose(), (np.array([2.0, 0.0, 1.0]), np.eye(3))]  # link4 far from everything

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
 
-from aegis_gym.geometry import Ellipsoid, axis_angle_to_matrix, fit_mvee
+from aegis_gym.geometry import Ellipsoid, axis_angle_to_matrix, fit_mvee, fit_mvee_pieces
 from aegis_gym.geometry.mvee import CONTAINMENT_MARGIN, _solve_spd, mvee_reference
 
 RNG = np.random.default_rng(7)
@@ -158,3 +158,56 @@ def test_spd_solver_falls_back_on_a_singular_matrix() -> None:
 def test_bad_input_raises(points, kwargs, match) -> None:
     with pytest.raises(ValueError, match=match):
         fit_mvee(points, **kwargs)
+
+
+# ---------------------------------------------------------------- pieces
+def hull_samples(points: np.ndarray, count: int = 4000) -> np.ndarray:
+    """Random points of the convex hull of ``points`` (convex combinations of its vertices, and its surface)."""
+    vertices = points[ConvexHull(points).vertices]
+    weights = RNG.dirichlet(np.full(len(vertices), 0.3), size=count)
+    pairs = RNG.integers(0, len(vertices), size=(count, 2))
+    t = RNG.uniform(size=(count, 1))
+    edges = vertices[pairs[:, 0]] * t + vertices[pairs[:, 1]] * (1 - t)  # chords between vertices
+    return np.concatenate([weights @ vertices, edges, vertices])
+
+
+@pytest.mark.parametrize("name", ["uniform_box", "box_surface", "gaussian"])
+@pytest.mark.parametrize("pieces", [2, 3])
+def test_pieces_cover_the_whole_convex_hull(name: str, pieces: int) -> None:
+    cloud = clouds()[name]
+    parts = fit_mvee_pieces(cloud, pieces)
+    assert len(parts) == pieces
+    samples = hull_samples(cloud)
+    inside = np.zeros(len(samples), dtype=bool)
+    for part in parts:
+        inside |= part.contains(samples)
+    assert inside.all(), f"{(~inside).sum()} hull points outside every piece"
+
+
+def test_pieces_overshoot_a_cylinder_less_than_one_ellipsoid() -> None:
+    # a mug-like cylinder, radius 4.7 cm, half-height 6.6 cm: one MVEE reaches ~√3 of the half-height above its centre
+    angle = RNG.uniform(0, 2 * np.pi, 600)
+    height = RNG.uniform(-0.066, 0.066, 600)
+    cylinder = np.c_[0.047 * np.cos(angle), 0.047 * np.sin(angle), height]
+    cylinder = np.concatenate([cylinder, [[0, 0, 0.066], [0, 0, -0.066]]])
+
+    def top(ellipsoid: Ellipsoid) -> float:  # highest point of the ellipsoid
+        return float(ellipsoid.center[2] + np.linalg.norm(ellipsoid.rotation[2] * ellipsoid.semi_axes))
+
+    whole, = fit_mvee_pieces(cylinder, 1)
+    np.testing.assert_allclose(whole.semi_axes, fit_mvee(cylinder).semi_axes)
+    two = fit_mvee_pieces(cylinder, 2)
+    assert top(whole) > 0.10
+    assert max(top(part) for part in two) < top(whole) - 0.015
+
+
+def test_pieces_of_flat_or_tiny_clouds_fall_back_to_one_ellipsoid() -> None:
+    flat = np.c_[RNG.uniform(-1, 1, (50, 2)) * 0.05, np.zeros(50)]
+    assert len(fit_mvee_pieces(flat, 3)) == 1
+    assert len(fit_mvee_pieces(np.zeros((2, 3)), 2)) == 1
+
+
+@pytest.mark.parametrize("pieces", [0, -1, 1.5, True])
+def test_pieces_must_be_a_positive_integer(pieces) -> None:
+    with pytest.raises(ValueError, match="pieces must be an integer >= 1"):
+        fit_mvee_pieces(clouds()["gaussian"], pieces)

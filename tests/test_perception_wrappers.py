@@ -6,6 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from aegis_gym.geometry import Ellipsoid
 from aegis_gym.perception import Identification, VLMClient
 from aegis_gym.wrappers import perception as perception_wrappers
 from aegis_gym.wrappers.perception import EllipsoidFitWrapper, ObstacleGroundingWrapper
@@ -156,10 +157,33 @@ def test_max_obstacles_fixes_the_slots_and_fills_the_unused_ones_with_nan():
     assert env._saved_kwargs["max_obstacles"] == 3
 
 
+def test_obstacle_pieces_fill_one_slot_each_and_cover_the_grounded_cloud():
+    env = EllipsoidFitWrapper(ObstacleGroundingWrapper(FakeSceneEnv()), max_obstacles=3, obstacle_pieces=2)
+    _, info = env.reset()
+    ellipsoids = info["ellipsoids"]
+    check_ellipsoids(ellipsoids, slots=3)
+    assert ellipsoids["count"] == 2 and ellipsoids["names"] == (MUG, MUG, "")
+    assert ellipsoids["roles"][:2] == ("obstacle", "obstacle")
+    points = env.get_wrapper_attr("points")
+    inside = np.zeros(len(points), dtype=bool)
+    for row in range(2):
+        piece = Ellipsoid(ellipsoids["center"][row], ellipsoids["rotation"][row], ellipsoids["semi_axes"][row])
+        inside |= piece.contains(points)
+    assert inside.all()
+    assert env._saved_kwargs["obstacle_pieces"] == 2
+    with pytest.raises(ValueError, match=r"1 obstacles \(red_coffee_mug_obstacle_1\) fitted as 2 ellipsoids "
+                                         r"\(obstacle_pieces=2\).*max_obstacles=1"):
+        EllipsoidFitWrapper(ObstacleGroundingWrapper(FakeSceneEnv()), obstacle_pieces=2).reset()
+    for name in ("obstacle_pieces", "link_pieces"):
+        with pytest.raises(ValueError, match=f"{name} must be an integer >= 1; got 0"):
+            EllipsoidFitWrapper(ObstacleGroundingWrapper(FakeSceneEnv()), **{name: 0})
+
+
 def test_fit_runs_only_when_grounding_updates(monkeypatch):
     calls = []
-    real_fit = perception_wrappers.fit_mvee
-    monkeypatch.setattr(perception_wrappers, "fit_mvee", lambda points, **kw: calls.append(len(points)) or real_fit(points, **kw))
+    real_fit = perception_wrappers.fit_mvee_pieces
+    monkeypatch.setattr(perception_wrappers, "fit_mvee_pieces",
+                        lambda points, pieces, **kw: calls.append(len(points)) or real_fit(points, pieces, **kw))
     env = EllipsoidFitWrapper(ObstacleGroundingWrapper(FakeSceneEnv(), update_every=4, cameras=("agentview",)))
     env.reset()
     for _ in range(9):
@@ -349,7 +373,6 @@ def test_clearance_grows_every_obstacle_semi_axis_and_bad_values_are_refused():
 
 def test_the_collision_mesh_gripper_encloses_the_grippers_points_and_follows_the_pose():
     import aegis_gym
-    from aegis_gym.geometry import Ellipsoid
 
     env = EllipsoidFitWrapper(ObstacleGroundingWrapper(gym.make(aegis_gym.TOY_ID)), gripper_geometry="collision_mesh")
     _, info = env.reset(seed=1)

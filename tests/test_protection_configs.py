@@ -24,8 +24,9 @@ def test_aegis_wb_protects_the_whole_robot_against_the_obstacle_and_its_pedestal
     cfg = _resolved(["+filter=aegis_wb"])
     safety = cfg["filter"]
     assert safety["name"] == "aegis_wb" and safety["cbf"]["mode"] == "full"
-    assert safety["fit"]["protect"] == ["gripper", "carried_object", "arm"] and safety["fit"]["max_obstacles"] == 2
-    assert safety["fit"]["gripper_geometry"] == "paper" and safety["cbf"]["escape"] == {}
+    assert safety["fit"]["protect"] == ["gripper", "carried_object", "arm"] and safety["fit"]["max_obstacles"] == 4
+    assert safety["fit"]["obstacle_pieces"] == 2 and safety["fit"]["link_pieces"] == 3  # obstacle + pedestal, 2 pieces each
+    assert safety["fit"]["gripper_geometry"] == "collision_mesh" and safety["cbf"]["escape"] == {}
     settings = RunSettings.from_config(cfg, run_dir="/tmp/unused")
     # the filter's grounding arguments are merged over the perception preset's
     assert settings.safety.grounding["obstacle_set"] == "with_support"
@@ -38,16 +39,17 @@ def test_the_papers_layers_stay_gripper_only(name):
     settings = RunSettings.from_config(_resolved([f"+filter={name}"]), run_dir="/tmp/unused")
     assert settings.safety.fit["protect"] == ["gripper"] and settings.safety.fit["max_obstacles"] == 1
     assert settings.safety.fit["gripper_geometry"] == "paper" and settings.safety.cbf.get("escape") is None
+    assert settings.safety.fit["obstacle_pieces"] == 1 and settings.safety.fit["link_pieces"] == 1
     assert settings.safety.grounding["obstacle_set"] == "identified" and settings.safety.grounding["carried_object"] is False
 
 
 @pytest.mark.parametrize(
     ("step", "protect", "obstacle_set", "slots"),
     [
-        ("gripper", ["gripper"], "identified", 1),
-        ("carried_object", ["gripper", "carried_object"], "identified", 1),
-        ("arm", ["gripper", "carried_object", "arm"], "identified", 1),
-        ("support", ["gripper", "carried_object", "arm"], "with_support", 2),
+        ("gripper", ["gripper"], "identified", 2),
+        ("carried_object", ["gripper", "carried_object"], "identified", 2),
+        ("arm", ["gripper", "carried_object", "arm"], "identified", 2),
+        ("support", ["gripper", "carried_object", "arm"], "with_support", 4),
     ],
 )
 def test_the_protection_ablation_adds_one_part_per_step(step, protect, obstacle_set, slots):

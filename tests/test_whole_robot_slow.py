@@ -11,16 +11,13 @@ import numpy as np
 import pytest
 
 import aegis_gym
+from aegis_gym.geometry import Ellipsoid
+from aegis_gym.pipeline.build import safety_layers
 from aegis_gym.policies.scripted import ScriptedExpert
 from aegis_gym.wrappers import make_safe_env
 
 ROOT = Path(__file__).resolve().parents[1]
-ORACLE_SEG = {"identify": "oracle", "ground": "segmentation", "keep_fraction": 1.0, "voxel_size": 0.005}
-WHOLE_ROBOT = {  # conf/filter/aegis_wb.yaml with conf/perception/oracle_seg.yaml
-    "grounding": {**ORACLE_SEG, "obstacle_set": "with_support", "carried_object": True},
-    "fit": {"protect": ["gripper", "carried_object", "arm"], "max_obstacles": 2},
-    "cbf": {"mode": "full", "escape": {}},
-}
+WHOLE_ROBOT = safety_layers(ROOT / "conf", "aegis_wb")  # what +filter=aegis_wb with oracle_seg runs
 BARE = {"grounding": None, "fit": None, "cbf": None}
 
 
@@ -75,3 +72,52 @@ def test_a_collision_the_bare_expert_makes_with_the_arm_or_its_load_is_prevented
     assert not safe["collision"]["collided"], safe["collision"]
     assert safe["collision"]["collision_cause"] == "none"
     assert np.isfinite(safe["cbf"]["h_min"]) and safe["cbf"]["intervention_count"] > 0
+
+
+@pytest.mark.slow
+@pytest.mark.ci
+def test_link_pieces_cover_each_links_geometry_and_ride_on_their_link():
+    env = make_safe_env(aegis_gym.SAFELIBERO_ID, **WHOLE_ROBOT, monitor={}, suite="spatial", task=0, level="II", cameras=())
+    try:
+        _, info = env.reset(options={"episode": 0})
+        pieces = WHOLE_ROBOT["fit"]["link_pieces"]
+        assert pieces > 1
+        scene = env.unwrapped.scene
+        rng = np.random.default_rng(0)
+        for _ in range(15):  # move the arm: the pieces must follow their links
+            _, _, _, _, info = env.step(np.r_[rng.uniform(-0.5, 0.5, 6), -1.0])
+        slots = info["ellipsoids"]
+        links = WHOLE_ROBOT["fit"]["arm_links"]
+        positions, rotations = scene.link_poses(links)
+        for index, link in enumerate(links):
+            rows = [row for row, twist in enumerate(slots["protected_twist"]) if twist == link]
+            assert [slots["protected_names"][row] for row in rows] == [f"{link}#{piece}" for piece in range(pieces)]
+            world = positions[index] + scene.link_points(link) @ rotations[index].T
+            inside = np.zeros(len(world), dtype=bool)
+            for row in rows:
+                inside |= Ellipsoid(slots["protected_center"][row], slots["protected_rotation"][row],
+                                    slots["protected_semi_axes"][row]).contains(world)
+            assert inside.all(), (link, int((~inside).sum()))
+        assert np.isfinite(info["cbf"]["h_pairs"][2:]).any()  # the pieces get rows of their own
+    finally:
+        env.close()
+
+
+@pytest.mark.slow
+def test_the_readme_main_job_shows_the_bare_expert_colliding_and_aegis_wb_not(tmp_path):
+    """`python run.py` and `python run.py +filter=aegis_wb` on the default episodes (README, "Main job")."""
+    from hydra import compose, initialize_config_dir
+
+    from aegis_gym.pipeline.results import read_jsonl
+    from aegis_gym.pipeline.runner import run
+
+    outcomes = {}
+    for name, extra in (("bare", []), ("aegis_wb", ["+filter=aegis_wb"])):
+        with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
+            cfg = compose("config", [*extra, "progress=false", "output.plots=false", f"run_dir={tmp_path / name}"])
+        run(cfg)
+        outcomes[name] = read_jsonl(tmp_path / name / "episodes.jsonl")
+    assert len(outcomes["bare"]) == len(outcomes["aegis_wb"]) == 3
+    assert all(r["collided_displacement"] and r["collision_cause"] == "gripper" for r in outcomes["bare"])
+    assert not any(r["collided_displacement"] or r["collided_contact"] for r in outcomes["aegis_wb"])
+    assert sum(r["success"] for r in outcomes["aegis_wb"]) >= sum(r["success"] for r in outcomes["bare"])

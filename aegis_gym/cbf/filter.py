@@ -450,7 +450,11 @@ class EllipsoidCBF:
         return self._step(action, nominal, _GRIPPER_ONLY, [body], obstacles, start)
 
     def filter_protected(
-        self, action: np.ndarray, protected: Sequence[ProtectedEllipsoid], obstacles: Sequence[Ellipsoid]
+        self,
+        action: np.ndarray,
+        protected: Sequence[ProtectedEllipsoid],
+        obstacles: Sequence[Ellipsoid],
+        pairs: np.ndarray | None = None,
     ) -> tuple[np.ndarray, FilterReport]:
         """Return the safe action and a :class:`FilterReport`: one row per (protected body, obstacle) pair.
 
@@ -459,6 +463,9 @@ class EllipsoidCBF:
             protected: the protected bodies at the current pose (unique names).
             obstacles: obstacle ellipsoids. No obstacle or no protected body ⇒ the action is
                 returned unchanged.
+            pairs: optional (len(protected), len(obstacles)) bool mask: rows only for the True
+                pairs (the caller prunes pairs too far apart to meet within a step); the others
+                report ``pair_h = +inf``. ``None``: every pair.
 
         Raises:
             ValueError: a wrong action shape or non-finite action, a protected entry that is not
@@ -495,7 +502,15 @@ class EllipsoidCBF:
             raise ValueError(f"protected names must be unique; got {list(names)}")
         if not obstacles:
             names, bodies = (), []
-        return self._step(action, nominal, names, bodies, obstacles, start)
+        mask = None
+        if pairs is not None and bodies:
+            pairs = np.asarray(pairs)
+            if pairs.shape != (len(bodies), len(obstacles)) or pairs.dtype != np.bool_:
+                raise ValueError(f"pairs must be a bool array of shape {(len(bodies), len(obstacles))} (protected × "
+                                 f"obstacles); got {pairs.dtype} {pairs.shape}")
+            if not pairs.all():
+                mask = pairs.tolist()
+        return self._step(action, nominal, names, bodies, obstacles, start, mask)
 
     def _step(
         self,
@@ -505,8 +520,9 @@ class EllipsoidCBF:
         bodies: list[_Body],
         obstacles: Sequence[Ellipsoid],
         start: float,
+        mask: list[list[bool]] | None = None,
     ) -> tuple[np.ndarray, FilterReport]:
-        """Rows for every pair, the bounded QP, the virtual-state update and the report."""
+        """Rows for every pair (those of ``mask`` when given), the bounded QP, the virtual-state update and the report."""
         count = len(obstacles)
         if count != self._obstacle_count:
             self._z, self._obstacle_count = {}, count
@@ -516,7 +532,12 @@ class EllipsoidCBF:
         if not bodies:
             return action.copy(), FilterReport(np.full(count, math.inf), math.inf, False, True, _elapsed_us(start),
                                                0.0, pair_h=np.zeros((0, count)))
-        rows = self._rows(bodies, self._obstacle_constants(obstacles))
+        rows = self._rows(bodies, self._obstacle_constants(obstacles), mask)
+        if mask is not None:  # a pruned pair starts again from the centre direction when it comes back
+            self._z = {key: z for key, z in self._z.items() if mask[names.index(key[0])][key[1]]}
+            if not rows:
+                return action.copy(), FilterReport(np.full(count, math.inf), math.inf, False, True, _elapsed_us(start),
+                                                   0.0, pair_h=np.full((len(bodies), count), math.inf), protected=names)
         qp_start = time.perf_counter()
         safe, sigmas, active, outcome = self._solve(nominal, rows)
         qp_us = _elapsed_us(qp_start)
@@ -528,23 +549,30 @@ class EllipsoidCBF:
             states[key] = (z0 / norm, z1 / norm, z2 / norm) if 0.0 < norm < math.inf else z  # NaN fails too
         binding = tuple([row.key for row, bound_it in zip(rows, active) if bound_it])
         h_values = [row.h for row in rows]
-        if len(bodies) == 1:
+        if mask is not None:
+            pair_h = np.full((len(bodies), count), math.inf)
+            for row in rows:
+                pair_h[names.index(row.key[0]), row.key[1]] = row.h
+            h = pair_h.min(axis=0)
+        elif len(bodies) == 1:
             h = np.array(h_values)
             pair_h = h.reshape(1, count)
         else:
             pair_h = np.array(h_values).reshape(len(bodies), count)
             h = np.array([min(h_values[j::count]) for j in range(count)])
-        report = FilterReport(h, min(h_values), outcome.intervened, outcome.feasible, _elapsed_us(start),
+        report = FilterReport(h, min(h_values, default=math.inf), outcome.intervened, outcome.feasible, _elapsed_us(start),
                               math.dist(safe, nominal), pair_h, names, binding, outcome.rows_used, outcome.fallback,
                               outcome.rotation_scale, outcome.clipped, qp_us, outcome.solver)
         return np.array(safe), report
 
-    def _rows(self, bodies: list[_Body], constants: list[tuple]) -> list[_Row]:
-        """One :class:`_Row` per (body, obstacle) pair, bodies outer."""
+    def _rows(self, bodies: list[_Body], constants: list[tuple], mask: list[list[bool]] | None = None) -> list[_Row]:
+        """One :class:`_Row` per (body, obstacle) pair (per True pair of ``mask``), bodies outer."""
         alpha, margin, k, rate = self.alpha, self.margin, self.k, self.rotation_rate
         rows = []
-        for name, rotation, inv_semi_axes, center, lever, twist_columns, drift in bodies:
+        for body_index, (name, rotation, inv_semi_axes, center, lever, twist_columns, drift) in enumerate(bodies):
             for index, (obstacle_center, obstacle_shape) in enumerate(constants):
+                if mask is not None and not mask[body_index][index]:
+                    continue
                 key = (name, index)
                 z = self._z.get(key)
                 if z is None:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from aegis_gym.geometry.ellipsoid import Ellipsoid, contact_function
-from aegis_gym.geometry.mvee import fit_mvee
+from aegis_gym.geometry.mvee import fit_mvee, fit_mvee_pieces
 from aegis_gym.geometry.rotations import axis_angle_to_matrix, matrix_to_quat, quat_to_axis_angle, quat_to_matrix, skew
 
 __all__ = [
@@ -11,6 +11,7 @@ __all__ = [
     "axis_angle_to_matrix",
     "contact_function",
     "fit_mvee",
+    "fit_mvee_pieces",
     "matrix_to_quat",
     "quat_to_axis_angle",
     "quat_to_matrix",

@@ -15,7 +15,7 @@ from scipy.spatial import ConvexHull
 from aegis_gym.checks import finite_array, positive_float
 from aegis_gym.geometry.ellipsoid import Ellipsoid
 
-__all__ = ["fit_mvee", "mvee_reference"]
+__all__ = ["fit_mvee", "fit_mvee_pieces", "mvee_reference"]
 
 CONTAINMENT_MARGIN = 1e-9
 """Relative growth applied after the exact rescale, so rounding never leaves a point outside."""
@@ -111,6 +111,69 @@ def fit_mvee(points: np.ndarray, *, min_semi_axis: float = 0.005, tol: float = 1
     worst = float(np.einsum("ij,ij->i", scaled, scaled).max())
     semi_axes = semi_axes * (np.sqrt(max(worst, 1.0)) * (1.0 + CONTAINMENT_MARGIN))
     return Ellipsoid(center=center, rotation=rotation, semi_axes=semi_axes)
+
+
+def fit_mvee_pieces(points: np.ndarray, pieces: int, *, min_semi_axis: float = 0.005) -> list[Ellipsoid]:
+    """Cover the convex hull of ``points`` by ``pieces`` ellipsoids: one MVEE per slab along its longest axis.
+
+    One ellipsoid round a box or a cylinder overshoots it by up to √3 along every axis (it touches
+    the corners); cut into slabs, the overshoot along the cut axis shrinks with the slab. Steps:
+    the MVEE of the whole cloud names the longest axis u → the hull's vertices are projected on u
+    and the range is cut into ``pieces`` equal slabs → each slab's points are its hull vertices plus
+    the points where the hull's edges cross its two cut planes (so each slab holds exactly the hull
+    ∩ slab, a convex set, and the union of the pieces covers the whole hull, every input point
+    included) → :func:`fit_mvee` of each.
+
+    Args:
+        points: (n, 3) finite points, n ≥ 1.
+        pieces: number of slabs (int ≥ 1); 1 returns ``[fit_mvee(points)]``.
+        min_semi_axis: smallest semi-axis of every piece, metres (> 0).
+
+    Returns:
+        ``pieces`` ellipsoids (fewer when the cloud is flat or too small to have a 3-D hull: then
+        the single MVEE).
+
+    Example:
+        >>> box = np.array([[x, y, z] for x in (-0.05, 0.05) for y in (-0.05, 0.05) for z in (-0.1, 0.1)])
+        >>> one, = fit_mvee_pieces(box, 1)
+        >>> two = fit_mvee_pieces(box, 2)
+        >>> round(float(one.semi_axes.max()), 3), [round(float(e.semi_axes.max()), 3) for e in two]
+        (0.173, [0.087, 0.087])
+        >>> bool(np.all([any(e.contains(p[None])[0] for e in two) for p in box]))
+        True
+    """
+    whole = fit_mvee(points, min_semi_axis=min_semi_axis)
+    if isinstance(pieces, bool) or int(pieces) != pieces or pieces < 1:
+        raise ValueError(f"pieces must be an integer >= 1; got {pieces!r}")
+    if pieces == 1 or len(points) < 4:
+        return [whole]
+    points = np.asarray(points, dtype=np.float64)
+    try:
+        hull = ConvexHull(points)
+    except Exception:  # noqa: BLE001 - qhull refuses flat clouds: one ellipsoid covers them
+        return [whole]
+    axis = whole.rotation[:, int(np.argmax(whole.semi_axes))]
+    vertices = points[hull.vertices]
+    along = vertices @ axis
+    edges = np.unique(np.sort(np.concatenate([hull.simplices[:, [0, 1]], hull.simplices[:, [1, 2]],
+                                              hull.simplices[:, [0, 2]]]), axis=1), axis=0)
+    start, end = points[edges[:, 0]], points[edges[:, 1]]
+    start_s, end_s = start @ axis, end @ axis
+    cuts = np.linspace(along.min(), along.max(), int(pieces) + 1)
+
+    def crossings(level: float) -> np.ndarray:
+        crossing = (start_s - level) * (end_s - level) < 0.0
+        t = (level - start_s[crossing]) / (end_s[crossing] - start_s[crossing])
+        return start[crossing] + t[:, None] * (end[crossing] - start[crossing])
+
+    planes = [crossings(level) for level in cuts]
+    result = []
+    for index in range(int(pieces)):
+        low, high = cuts[index], cuts[index + 1]
+        inside = vertices[(along >= low) & (along <= high)]
+        slab = np.concatenate([inside, planes[index], planes[index + 1]])
+        result.append(fit_mvee(slab, min_semi_axis=min_semi_axis))
+    return result
 
 
 def _mvee_covariance(points: np.ndarray, tol: float, max_iter: int) -> tuple[np.ndarray, np.ndarray]:

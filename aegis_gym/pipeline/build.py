@@ -7,7 +7,9 @@ the function that needs them, in the process that uses them.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 from aegis_gym.errors import ConfigError
@@ -87,3 +89,22 @@ def check_perception(settings: RunSettings) -> None:
 
         vlm = dict(grounding["vlm"])
         VLMClient(vlm.pop("base_url"), vlm.pop("model"), **vlm).check()
+
+
+def safety_layers(conf_dir: str | os.PathLike, filter_name: str, perception: str = "oracle_seg") -> dict[str, dict[str, Any]]:
+    """``make_safe_env``'s ``grounding``, ``fit`` and ``cbf`` arguments of ``+filter=<filter_name>``
+    with ``perception=<perception>``, composed from the Hydra configs in ``conf_dir``: scripts and
+    tests build the layer from the same files as ``run.py``, never from a copy.
+
+    Example:
+        >>> from pathlib import Path
+        >>> layers = safety_layers(Path("conf").absolute(), "aegis_wb")
+        >>> sorted(layers), layers["fit"]["protect"], layers["grounding"]["obstacle_set"]
+        (['cbf', 'fit', 'grounding'], ['gripper', 'carried_object', 'arm'], 'with_support')
+    """
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(str(Path(conf_dir).absolute()), version_base="1.3"):
+        cfg = compose("config", [f"+filter={filter_name}", f"perception={perception}"])
+    safety = RunSettings.from_config(cfg, run_dir=os.devnull).safety
+    return {"grounding": dict(safety.grounding), "fit": dict(safety.fit), "cbf": dict(safety.cbf)}

@@ -70,8 +70,8 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         drift: include the arm links' posture null-space drift in their rows.
         rotation_rate: the model's rad/s per rotation action unit (10 = OSC_POSE's, consistent with
             the translation's 1 m/s; 1 = the paper's model, see :class:`~aegis_gym.cbf.EllipsoidCBF`).
-        near_distance: protected ellipsoids farther than this (m, a lower bound of their distance)
-            from every obstacle get no rows that step; ``None`` = rows for every pair, always.
+        near_distance: a (protected ellipsoid, obstacle) pair farther apart than this (m, a lower
+            bound of their distance) gets no row that step; ``None`` = rows for every pair, always.
         escape: keyword arguments of :class:`aegis_gym.cbf.escape.StallEscape` (``{}`` = its
             defaults: after 10 blocked steps, steer the reference up over the obstacle), or
             ``None`` (the paper's filter: a blocked policy stays blocked). The sent action is
@@ -149,7 +149,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._intervention_count = 0
         if self.escape is not None:
             self.escape.reset()
-        protected = self._protected_bodies(every_slot=True)
+        protected, _ = self._protected_bodies(every_slot=True)
         pairs = np.array([[barrier(body.ellipsoid, obstacle, _initial_z(body.ellipsoid, obstacle)).h
                            for obstacle in self._obstacles] for body in protected]).reshape(len(protected),
                                                                                               len(self._obstacles))
@@ -168,7 +168,8 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         escaping = self.escape is not None and self.escape.active
         reference = self.escape.reference(nominal) if escaping else nominal
         if active:
-            safe, report = self.filter.filter_protected(reference, self._protected_bodies(), self._obstacles)
+            bodies, pairs = self._protected_bodies()
+            safe, report = self.filter.filter_protected(reference, bodies, self._obstacles, pairs)
         else:
             self._far_gaps = None
             safe, report = self.filter.filter_protected(reference, (), ())
@@ -198,30 +199,34 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._reach = rows["semi_axes"].max(axis=1) if count else np.zeros(0)
         self._slots = len(ellipsoids["center"])
         self._protected = {key: ellipsoids[key] for key in PROTECTED_FIELDS}
-        self._links = tuple(twist for twist in ellipsoids["protected_twist"] if twist != EE_TWIST)
+        self._links = tuple(dict.fromkeys(twist for twist in ellipsoids["protected_twist"] if twist != EE_TWIST))
         return ellipsoids
 
-    def _protected_bodies(self, *, every_slot: bool = False) -> list[ProtectedEllipsoid]:
+    def _protected_bodies(self, *, every_slot: bool = False) -> tuple[list[ProtectedEllipsoid], np.ndarray | None]:
         """The active protected slots near an obstacle (all active ones with ``every_slot``), with their
-        levers, twist maps and drift.
+        levers, twist maps and drift, and the (bodies, obstacles) mask of the pairs that get rows
+        (``None``: every pair).
 
-        A slot farther than ``near_distance`` from every obstacle (a lower bound: centre distance
-        minus both largest semi-axes) gets no rows this step: no part of the robot moves that far in
-        one control step, and its rows return as soon as it comes closer. With no link near, the
-        arm's Jacobians are not computed at all.
+        A pair farther apart than ``near_distance`` (a lower bound: centre distance minus both
+        largest semi-axes) gets no row this step, and a slot with no near pair no rows at all: no
+        part of the robot moves that far in one control step, and a row returns as soon as its pair
+        comes closer. With no link near, the arm's Jacobians are not computed at all.
         """
         scene = self.env.unwrapped.scene
         slots = self._protected
         centers, reach = slots["protected_center"], self._reach
         near = slots["protected_active"].copy()
         self._far_gaps = None
+        pairs = None
         if self._obstacles and self.near_distance is not None and not every_slot:
             gaps = np.linalg.norm(centers[:, None, :] - self._obstacle_centers[None], axis=2)
             gaps -= np.nanmax(slots["protected_semi_axes"], axis=1, initial=0.0)[:, None] + reach[None]
-            far = near & ~(gaps <= self.near_distance).any(axis=1)
-            near &= ~far
+            close = (gaps <= self.near_distance) & near[:, None]
+            near &= close.any(axis=1)
+            pairs = close[near]
+            far = slots["protected_active"][:, None] & ~close
             if far.any():  # what the record reports for them: a lower bound of h, above near_distance
-                self._far_gaps = np.where(far[:, None], gaps, np.inf)
+                self._far_gaps = np.where(far, gaps, np.inf)
         links = tuple(twist for twist, is_near in zip(slots["protected_twist"], near) if is_near and twist != EE_TWIST)
         kinematics = scene.link_kinematics(self._links) if links else None
         ee_position = np.asarray(scene.ee_pose()[0], dtype=np.float64)
@@ -238,7 +243,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             drift = kinematics.drift[link] if self.drift else None
             bodies.append(ProtectedEllipsoid.trusted(name, ellipsoid, ellipsoid.center - kinematics.positions[link],
                                                      kinematics.twist_maps[link], drift))
-        return bodies
+        return bodies, pairs
 
     def _record(self, nominal: np.ndarray, safe: np.ndarray, report: FilterReport, *, active: bool, intervened: bool,
                 escaping: bool) -> dict[str, Any]:
@@ -249,7 +254,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         rows = [names.index(name) for name in report.protected]
         if rows and report.pair_h.size:
             pairs[rows, : report.pair_h.shape[1]] = report.pair_h
-        if self._far_gaps is not None:  # bodies beyond near_distance: their distance's lower bound
+        if self._far_gaps is not None:  # pairs beyond near_distance: their distance's lower bound
             gaps = self._far_gaps
             pairs[:, : gaps.shape[1]] = np.minimum(pairs[:, : gaps.shape[1]], gaps)
             h[: gaps.shape[1]] = np.minimum(h[: gaps.shape[1]], gaps.min(axis=0))

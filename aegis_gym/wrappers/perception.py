@@ -26,7 +26,7 @@ import numpy as np
 
 from aegis_gym.envs.scene import CameraFrame
 from aegis_gym.errors import StackError
-from aegis_gym.geometry import Ellipsoid, fit_mvee, quat_to_matrix
+from aegis_gym.geometry import Ellipsoid, fit_mvee, fit_mvee_pieces, quat_to_matrix
 from aegis_gym.geometry.gripper import EE_OFFSET, EE_SEMI_AXES, TALL_OBJECT_SEMI_AXES
 from aegis_gym.perception.clean import DEFAULT_EPS_SCALE, DEFAULT_KEEP_FRACTION, DEFAULT_MIN_POINTS, STAGES
 from aegis_gym.perception.grounding import GroundingDinoDetector, segmentation_mask
@@ -562,8 +562,9 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
       when the instruction mentions one of ``tall_object_keywords`` and the carried object is not
       protected separately), ``"carried_object"`` (the MVEE of the grounding's held-object capture,
       fitted once per grasp in the frame it rides in and posed with that frame; inactive while
-      nothing is held) and ``"arm"`` (one slot per link of ``arm_links``: the MVEE of the link's
-      collision geometry in its own frame, fitted once per env, posed with ``scene.link_poses``).
+      nothing is held) and ``"arm"`` (``link_pieces`` slots per link of ``arm_links``: the MVEE of
+      the link's collision geometry in its own frame, or of its slabs, fitted once per env, posed
+      with ``scene.link_poses``).
       ``protected_twist`` names where each slot's motion comes from: ``"ee"`` (the gripper and the
       carried object ride on the end effector) or the link body (the CBF then maps the commanded
       end-effector twist through that link's Jacobian).
@@ -583,9 +584,9 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             paper's proxy) or ``"collision_mesh"`` (the MVEE of the gripper's own geometry,
             ``scene.gripper_points()`` with the fingers open after reset, in the end-effector frame:
             for robosuite's Panda semi-axes ≈ (0.033, 0.088, 0.129) m, half the paper's volume).
-            Measured with aegis_wb on 64 SafeLIBERO episodes, it did not raise the scripted expert's
-            success (37 vs 39 with the paper's proxy) and let one forearm contact through: the
-            paper's larger proxy also shields the wrist. The default stays the paper's.
+            With one ellipsoid per link the paper's larger proxy also shields the wrist (the mesh
+            MVEE alone let a forearm contact through on 64 episodes); with ``link_pieces`` the links
+            cover the wrist and aegis_wb uses the mesh MVEE. The default stays the paper's.
         clearance: metres added to every semi-axis of every obstacle ellipsoid (≥ 0). The cameras
             see an obstacle's near faces only, and the MVEE of what they see can fall short of the
             hidden ones: 98–100 % of an obstacle's mesh vertices lie inside the fitted ellipsoid
@@ -595,6 +596,13 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         protect: which parts of the robot are protected: any of ``"gripper"``,
             ``"carried_object"``, ``"arm"``.
         arm_links: link bodies protected by ``"arm"``.
+        obstacle_pieces: ellipsoids per grounded obstacle (int ≥ 1): its cloud's convex hull cut
+            into this many slabs along its longest axis, one MVEE each
+            (:func:`aegis_gym.geometry.fit_mvee_pieces`); every piece is an obstacle slot, so
+            ``max_obstacles`` must hold members × pieces. One ellipsoid round a mug or a box
+            overshoots its top by up to √3 of its half-height; two cut that overshoot by half.
+        link_pieces: ellipsoids per arm link (int ≥ 1), cut the same way; the slots are named
+            ``<link>#<i>`` when there is more than one.
 
     Raises:
         ValueError: bad sizes, an unknown ``protect`` entry; at reset, more grounded obstacles
@@ -629,6 +637,8 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gripper_geometry: str = "paper",
         clearance: float = DEFAULT_CLEARANCE,
         arm_links: Sequence[str] = ARM_LINKS,
+        obstacle_pieces: int = 1,
+        link_pieces: int = 1,
     ) -> None:
         require_scene(env, "EllipsoidFitWrapper")
         semi_axes = {}
@@ -646,6 +656,8 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         count("min_points", min_points)
         positive_float("min_semi_axis", min_semi_axis)
         count("max_obstacles", max_obstacles)
+        count("obstacle_pieces", obstacle_pieces)
+        count("link_pieces", link_pieces)
         positive_float("clearance", clearance, allow_zero=True)
         if gripper_geometry not in GRIPPER_GEOMETRIES:
             raise ValueError(f"gripper_geometry must be one of {list(GRIPPER_GEOMETRIES)}, got {gripper_geometry!r}")
@@ -674,6 +686,8 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             arm_links=links,
             gripper_geometry=gripper_geometry,
             clearance=clearance,
+            obstacle_pieces=obstacle_pieces,
+            link_pieces=link_pieces,
         )
         gym.Wrapper.__init__(self, env)
         self.ee_semi_axes = semi_axes["ee_semi_axes"]
@@ -688,12 +702,15 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._gripper_mesh: Ellipsoid | None = None  # the collision_mesh gripper in the EE frame, fitted once
         self.protect = protect
         self.arm_links = links if "arm" in protect else ()
+        self.obstacle_pieces, self.link_pieces = int(obstacle_pieces), int(link_pieces)
+        arm_slots = [(link, f"{link}#{piece}" if self.link_pieces > 1 else link)
+                     for link in self.arm_links for piece in range(self.link_pieces)]
         names: list[str] = []
         twists: list[str] = []
         for part in protect:
             if part == "arm":
-                names += list(self.arm_links)
-                twists += list(self.arm_links)
+                names += [name for _, name in arm_slots]
+                twists += [link for link, _ in arm_slots]
             else:
                 names.append(part)
                 twists.append("ee")
@@ -703,8 +720,12 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._obstacles: list[tuple[str, str, Ellipsoid]] = []
         scene = self.env.unwrapped.scene
         # in each link's own frame, fitted once; a robot without these links fails here, not mid-episode
-        shapes = [fit_mvee(np.asarray(scene.link_points(link), dtype=np.float64), min_semi_axis=self.min_semi_axis)
-                  for link in self.arm_links]
+        shapes = []
+        for link in self.arm_links:
+            pieces = fit_mvee_pieces(np.asarray(scene.link_points(link), dtype=np.float64), self.link_pieces,
+                                     min_semi_axis=self.min_semi_axis)
+            shapes += pieces + pieces[-1:] * (self.link_pieces - len(pieces))  # a flat link: its one MVEE repeated
+        self._link_of_slot = np.repeat(np.arange(len(self.arm_links)), self.link_pieces)
         self._link_centers = np.array([shape.center for shape in shapes]).reshape(-1, 3)
         self._link_rotations = np.array([shape.rotation for shape in shapes]).reshape(-1, 3, 3)
         self._link_semi_axes = np.array([shape.semi_axes for shape in shapes]).reshape(-1, 3)
@@ -744,12 +765,15 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _refit_obstacles(self) -> None:
         start = time.perf_counter()
         clouds = self._grounding_attr("clouds")
-        fitted = [(cloud.name, cloud.role, self._grown(fit_mvee(cloud.points, min_semi_axis=self.min_semi_axis)))
-                  for cloud in clouds if len(cloud.points) >= self.min_points]
+        fitted = [(cloud.name, cloud.role, self._grown(piece))
+                  for cloud in clouds if len(cloud.points) >= self.min_points
+                  for piece in fit_mvee_pieces(cloud.points, self.obstacle_pieces, min_semi_axis=self.min_semi_axis)]
         if len(fitted) > self.max_obstacles:
+            members = list(dict.fromkeys(name for name, _, _ in fitted))
             raise ValueError(
-                f"the grounding found {len(fitted)} obstacles ({', '.join(name for name, _, _ in fitted)}) but "
-                f"EllipsoidFitWrapper has max_obstacles={self.max_obstacles} slots: raise max_obstacles"
+                f"the grounding found {len(members)} obstacles ({', '.join(members)}) fitted as {len(fitted)} "
+                f"ellipsoids (obstacle_pieces={self.obstacle_pieces}) but EllipsoidFitWrapper has "
+                f"max_obstacles={self.max_obstacles} slots: raise max_obstacles"
             )
         self._obstacles = fitted
         self._fit_ms = (time.perf_counter() - start) * 1e3
@@ -787,12 +811,13 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         for part in self.protect:
             if part == "arm":
                 positions, rotations = scene.link_poses(self.arm_links)
-                rows = slice(row, row + len(self.arm_links))
+                positions, rotations = positions[self._link_of_slot], rotations[self._link_of_slot]
+                rows = slice(row, row + len(self._link_of_slot))
                 arrays["center"][rows] = positions + np.einsum("nij,nj->ni", rotations, self._link_centers)
                 arrays["rotation"][rows] = rotations @ self._link_rotations
                 arrays["semi_axes"][rows] = self._link_semi_axes
                 active[rows] = True
-                row += len(self.arm_links)
+                row += len(self._link_of_slot)
                 continue
             ellipsoid = ee if part == "gripper" else self._carried_world(scene)
             if ellipsoid is not None:

@@ -13,6 +13,8 @@ fit:                          # EllipsoidFitWrapper
   ee_semi_axes: [0.06, 0.12, 0.11]   # gripper ellipsoid in the end-effector frame (m); = aegis_gym.geometry.gripper
   ee_offset: [0.0, 0.0, -0.08]
   min_semi_axis: 0.005               # smallest obstacle semi-axis (flat or thin clouds)
+  obstacle_pieces: 1          # ellipsoids per obstacle: its hull cut in slabs along the longest axis (max_obstacles >= members x pieces)
+  link_pieces: 1              # ellipsoids per arm link, cut the same way (slots <link>#<i>)
 cbf:                          # CBFActionWrapper
   mode: full
   alpha: 10.0                 # class-K gain: h_dot >= -alpha (h - margin)
@@ -24,5 +26,5 @@ cbf:                          # CBFActionWrapper
   rotation_rate: 10.0         # model rad/s per rotation unit: 10 = OSC_POSE (0.5 rad per 0.05 s step); 1 = the paper's model
   drift: true                 # arm rows include the posture null-space drift
   escape: null                # null: the paper's (a blocked policy stays blocked) | {} : StallEscape defaults (aegis_wb)
-  near_distance: 0.15         # m: protected ellipsoids farther than this from every obstacle get no rows that step
+  near_distance: 0.15         # m: a (protected ellipsoid, obstacle) pair farther apart than this gets no row that step
   enforce: true               # false: record h and the would-be correction, apply the nominal action

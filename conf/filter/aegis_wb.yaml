@@ -11,6 +11,9 @@ grounding:
   carried_object: true
 fit:
   protect: [gripper, carried_object, arm]
-  max_obstacles: 2
+  gripper_geometry: collision_mesh   # the gripper's own MVEE (the links' pieces shield the wrist)
+  obstacle_pieces: 2          # one ellipsoid round a mug or a box overshoots its top by up to sqrt(3) of its half-height
+  link_pieces: 3
+  max_obstacles: 4            # obstacle + pedestal, 2 pieces each
 cbf:
   escape: {}                  # a policy blocked for 10 steps is steered up over the obstacle (StallEscape defaults)

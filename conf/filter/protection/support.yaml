@@ -7,4 +7,4 @@ filter:
     carried_object: true
   fit:
     protect: [gripper, carried_object, arm]
-    max_obstacles: 2
+    max_obstacles: 4            # aegis_wb's obstacle_pieces=2 per member
