@@ -64,7 +64,7 @@ def test_default_is_scripted_goal_task1_level_ii_three_episodes_without_filter()
     assert "filter" not in cfg
     plan = plan_episodes(cfg["env"])
     assert [(i.scenario.suite, i.scenario.task, i.scenario.level, i.episode) for i in plan] == [
-        ("goal", 1, "II", 0), ("goal", 1, "II", 1), ("goal", 1, "II", 2)]
+        ("goal", 1, "II", 0), ("goal", 1, "II", 2), ("goal", 1, "II", 4)]
     assert method_names(cfg) == {"policy": "scripted", "filter": "none", "perception": "none", "variant": ""}
     with_filter = OmegaConf.to_container(_compose(["+filter=aegis"]), resolve=True)
     assert method_names(with_filter) == {"policy": "scripted", "filter": "aegis", "perception": "oracle_seg",
