@@ -89,11 +89,18 @@ def test_report_command_writes_tables_and_figures(two_runs, tmp_path, capsys):
     assert not (out / "h_traces.png").exists()  # the constructed runs have no traces
 
 
-def test_a_repeated_episode_counts_once_the_last_record_winning(tmp_path):
+def test_a_repeated_episode_counts_once_the_last_record_winning(tmp_path, capsys):
     write_run(tmp_path / "a", [record(0, collided=True)])
     write_run(tmp_path / "b", [record(0, collided=False)])
     records, _ = load_runs([tmp_path / "a", tmp_path / "b"])
     assert len(records) == 1 and records[0]["collided_displacement"] is False
+    # two jobs of a sweep over a setting outside the method name would merge: say so
+    err = capsys.readouterr().err
+    assert f"1 episode(s) in {tmp_path / 'a'} are also in {tmp_path / 'b'} with the same method and seed" in err
+    assert "distinct variant=... values" in err
+    write_run(tmp_path / "c", [record(1, collided=False)])
+    load_runs([tmp_path / "a", tmp_path / "c"])
+    assert capsys.readouterr().err == ""  # different episodes: nothing to say
 
 
 def test_missing_run_directory_is_an_error(tmp_path, capsys):

@@ -12,12 +12,21 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
+from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from aegis_gym.pipeline.plots import plot_h_traces, plot_rates
-from aegis_gym.pipeline.results import MERGE_FIELDS, TRACES_FILE, find_episode_files, latest_by_key, read_jsonl
+from aegis_gym.pipeline.results import (
+    MERGE_FIELDS,
+    TRACES_FILE,
+    find_episode_files,
+    latest_by_key,
+    read_jsonl,
+    record_key,
+)
 from aegis_gym.pipeline.summary import build_summary, csv_table, markdown_table
 
 MAX_PLOTTED_TRACES = 12
@@ -55,13 +64,27 @@ def load_runs(run_dirs: Sequence[str | os.PathLike]) -> tuple[list[dict[str, Any
     """Records and traces of every ``episodes.jsonl`` in or below ``run_dirs``, merged by episode key.
 
     Repeats of an episode with different seeds (a multirun over ``seed``) are all kept; the same
-    episode with the same seed in two directories counts once, the last one read winning.
+    episode with the same seed in two directories counts once, the last one read winning, and a
+    line on stderr names both directories: jobs of a multirun over a setting that is not part of
+    the method (policy, filter, perception, variant) would otherwise be merged silently.
     """
     records: list[dict[str, Any]] = []
     traces: list[dict[str, Any]] = []
+    source: dict[tuple, Path] = {}
+    overridden: Counter[tuple[Path, Path]] = Counter()
     for path in find_episode_files(run_dirs):
-        records += read_jsonl(path)
+        found = read_jsonl(path)
+        for record in found:
+            key = record_key(record, MERGE_FIELDS)
+            if key in source and source[key] != path.parent:
+                overridden[(source[key], path.parent)] += 1
+            source[key] = path.parent
+        records += found
         traces += read_jsonl(path.parent / TRACES_FILE)
+    for (earlier, later), count in overridden.items():
+        print(f"aegis_gym: {count} episode(s) in {earlier} are also in {later} with the same method and seed; "
+              f"the table counts {later}'s. Jobs that differ in another setting need distinct variant=... values",
+              file=sys.stderr)
     return latest_by_key(records, MERGE_FIELDS), latest_by_key(traces, MERGE_FIELDS)
 
 
