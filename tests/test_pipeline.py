@@ -29,7 +29,7 @@ RECORD_FIELDS = {
     "suite", "task", "level", "task_name", "instruction", "episode", "seed", "policy", "filter", "perception",
     "variant", "success", "steps", "horizon", "collided_displacement", "collided_contact",
     "first_step_displacement", "first_step_contact", "contact_count", "displacement", "collision_cause",
-    "collision_body", "h_min",
+    "collision_body", "h_min", "h_min_gripper", "h_min_carried_object", "h_min_arm",
     "intervention_count", "wall_s", "policy_ms", "filter_us", "perception_ms", "action_clipped_steps",
     "action_max_overshoot", "rendered_steps", "status", "error",
 }
@@ -105,6 +105,7 @@ def test_bare_run_writes_one_record_per_episode_and_the_table(tmp_path):
         assert (record["success"], record["steps"], record["horizon"]) == (False, 20, 20)
         assert record["task_name"] == "reach_the_goal"
         assert record["h_min"] is None and record["filter_us"] is None
+        assert record["h_min_gripper"] is record["h_min_carried_object"] is record["h_min_arm"] is None
     cell = summary["methods"][0]["cells"]["II"]["toy"]
     assert (cell["n"], cell["CAR"], cell["TSR"], cell["ETS"]) == (3, 100.0, 0.0, 20.0)
     assert json.loads((tmp_path / "summary.json").read_text()) == summary
@@ -123,6 +124,8 @@ def test_filter_keeps_h_nonnegative_where_the_bare_policy_collides(tmp_path):
     assert all(r["collided_contact"] for r in bare_records)  # level II: the obstacle is on the straight path
     assert all(r["intervention_count"] > 0 and r["filter_us"] > 0 for r in safe_records)
     assert all(r["h_min"] > -0.005 for r in safe_records)
+    # the toy protects only its gripper: the per-part minimum is the episode's minimum
+    assert all(r["h_min_gripper"] == r["h_min"] and r["h_min_arm"] is None for r in safe_records)
     assert all(r["perception"] == "oracle_seg" for r in safe_records)
     assert bare["methods"][0]["cells"]["II"]["avg"]["CAR"] < safe["methods"][0]["cells"]["II"]["avg"]["CAR"]
 

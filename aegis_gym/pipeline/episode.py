@@ -64,6 +64,9 @@ class _Stats:
     def __init__(self, keep_trace: bool) -> None:
         self.keep_trace = keep_trace
         self.h_min = math.inf
+        from aegis_gym.wrappers.perception import PROTECTED_PARTS  # imported by the env's wrappers already
+
+        self.h_min_parts = dict.fromkeys(PROTECTED_PARTS, math.inf)  # per protected part: gripper, carried_object, arm
         self.solve_us: list[float] = []
         self.clipped_steps = 0
         self.max_overshoot = 0.0
@@ -82,6 +85,11 @@ class _Stats:
         if cbf is not None:
             h = float(cbf["h_min"])
             self.h_min = min(self.h_min, h)
+            names = info.get("ellipsoids", {}).get("protected_names", ())
+            if names and "h_pairs" in cbf:
+                for name, row in zip(names, np.min(cbf["h_pairs"], axis=1, initial=math.inf)):
+                    part = name if name in self.h_min_parts else "arm"
+                    self.h_min_parts[part] = min(self.h_min_parts[part], float(row))
             if cbf["active"]:
                 self.solve_us.append(float(cbf["solve_us"]))
         if self.keep_trace:
@@ -184,6 +192,7 @@ def _outcome(env: Any, info: dict[str, Any], stats: _Stats) -> dict[str, Any]:
         "collision_cause": str(collision["collision_cause"]),
         "collision_body": str(collision["collision_body"]),
         "h_min": _finite_or_none(stats.h_min),
+        **{f"h_min_{part}": _finite_or_none(value) for part, value in stats.h_min_parts.items()},
         "intervention_count": int(cbf["intervention_count"]) if cbf is not None else 0,
         "filter_us": float(np.mean(stats.solve_us)) if stats.solve_us else None,
         "perception_ms": float(grounding["time_ms"]) if grounding is not None else None,
