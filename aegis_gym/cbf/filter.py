@@ -533,8 +533,9 @@ class EllipsoidCBF:
             return action.copy(), FilterReport(np.full(count, math.inf), math.inf, False, True, _elapsed_us(start),
                                                0.0, pair_h=np.zeros((0, count)))
         rows = self._rows(bodies, self._obstacle_constants(obstacles), mask)
+        position = {name: index for index, name in enumerate(names)} if mask is not None else None
         if mask is not None:  # a pruned pair starts again from the centre direction when it comes back
-            self._z = {key: z for key, z in self._z.items() if mask[names.index(key[0])][key[1]]}
+            self._z = {key: z for key, z in self._z.items() if mask[position[key[0]]][key[1]]}
             if not rows:
                 return action.copy(), FilterReport(np.full(count, math.inf), math.inf, False, True, _elapsed_us(start),
                                                    0.0, pair_h=np.full((len(bodies), count), math.inf), protected=names)
@@ -552,7 +553,7 @@ class EllipsoidCBF:
         if mask is not None:
             pair_h = np.full((len(bodies), count), math.inf)
             for row in rows:
-                pair_h[names.index(row.key[0]), row.key[1]] = row.h
+                pair_h[position[row.key[0]], row.key[1]] = row.h
             h = pair_h.min(axis=0)
         elif len(bodies) == 1:
             h = np.array(h_values)

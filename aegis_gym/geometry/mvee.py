@@ -142,9 +142,9 @@ def fit_mvee_pieces(points: np.ndarray, pieces: int, *, min_semi_axis: float = 0
         >>> bool(np.all([any(e.contains(p[None])[0] for e in two) for p in box]))
         True
     """
-    whole = fit_mvee(points, min_semi_axis=min_semi_axis)
     if isinstance(pieces, bool) or int(pieces) != pieces or pieces < 1:
         raise ValueError(f"pieces must be an integer >= 1; got {pieces!r}")
+    whole = fit_mvee(points, min_semi_axis=min_semi_axis)
     if pieces == 1 or len(points) < 4:
         return [whole]
     points = np.asarray(points, dtype=np.float64)
