@@ -77,6 +77,19 @@ def test_markdown_rows_compare_methods_side_by_side(two_runs):
             in lines)
 
 
+def test_success_by_collision_counts_in_tsr_not_in_tsr_without_collision():
+    # a safety-blind policy that pushes the obstacle aside and succeeds, one that succeeds cleanly, one that fails
+    records = [record(0, success=True, steps=100, collided=True), record(1, success=True, steps=150),
+               record(2, collided=True), record(3)]
+    records[2] |= {"collided_displacement": False, "collision_cause": "arm"}  # touched, did not move it
+    cell = build_summary(records)["methods"][0]["cells"]["II"]["avg"]
+    assert (cell["TSR"], cell["tsr_safe"], cell["CAR"], cell["car_any"]) == (50.0, 25.0, 75.0, 50.0)
+    lines = markdown_table(build_summary(records)).splitlines()
+    assert ("| policy | filter | perception | variant | level | n | CAR (displacement) | CAR (displacement or contact) "
+            "| TSR (no collision) | gripper | arm | carried_object | support | other |") in lines
+    assert "| pi05 | none | none |  | II | 4 | 75.0 | 50.0 | 25.0 | 0 | 1 | 0 | 0 | 1 |" in lines
+
+
 def test_report_command_writes_tables_and_figures(two_runs, tmp_path, capsys):
     out = tmp_path / "report"
     assert main([str(two_runs / "pi05-none"), str(two_runs / "multirun"), "--out", str(out)]) == 0

@@ -5,9 +5,13 @@
   ``car_contact`` (in ``summary.json``) uses the stricter contact criterion (the robot, or what it
   carries, touched the obstacle or its pedestal at some physics substep), ``car_any`` both
   (neither happened).
+- **TSR without collision** (``tsr_safe``, %): share of episodes that reached the goal and never
+  collided by either criterion. A safety-blind policy can succeed by pushing the obstacle aside;
+  this is the success a deployment could accept.
 - **Causes**: per cell, how many collided episodes were first disturbed by the ``gripper``, the
   ``arm``, the ``carried_object``, the ``support`` (the pedestal pushed) or ``other``
-  (``collision_cause`` of the records); :func:`markdown_table` prints them as a second table.
+  (``collision_cause`` of the records); :func:`markdown_table` prints them, with both CARs and
+  ``tsr_safe``, as a second table.
 - **TSR** (task success rate, %): share of episodes that reached the goal within the horizon.
 - **ETS** (executed task steps): mean policy steps, a timeout counting the full horizon.
 
@@ -40,7 +44,7 @@ def _ordered(values: Iterable[str], preferred: Sequence[str]) -> list[str]:
 
 
 def cell_metrics(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """CAR, TSR, ETS (and counts, ``car_contact``) of a set of episode records.
+    """CAR, TSR, ETS (and counts, ``car_contact``, ``car_any``, ``tsr_safe``) of a set of episode records.
 
     Metrics are ``None`` when no episode finished ok.
 
@@ -49,8 +53,8 @@ def cell_metrics(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
         ...              collided_contact=True, collision_cause="arm"),
         ...         dict(status="ok", success=False, steps=300, horizon=300, collided_displacement=True,
         ...              collided_contact=True, collision_cause="carried_object")]
-        >>> m = cell_metrics(rows); (m["CAR"], m["TSR"], m["ETS"], m["car_contact"], m["car_any"])
-        (50.0, 50.0, 200.0, 0.0, 0.0)
+        >>> m = cell_metrics(rows); (m["CAR"], m["TSR"], m["ETS"], m["car_contact"], m["car_any"], m["tsr_safe"])
+        (50.0, 50.0, 200.0, 0.0, 0.0, 0.0)
         >>> m["causes"]
         {'gripper': 0, 'arm': 1, 'carried_object': 1, 'support': 0, 'other': 0}
     """
@@ -64,13 +68,15 @@ def cell_metrics(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
         causes[cause if cause in causes else "other"] += 1
     if n == 0:
         return metrics | {"CAR": None, "TSR": None, "ETS": None, "car_contact": None, "car_any": None,
-                          "causes": causes}
+                          "tsr_safe": None, "causes": causes}
     return metrics | {
         "CAR": 100.0 * sum(not r["collided_displacement"] for r in ok) / n,
         "TSR": 100.0 * sum(bool(r["success"]) for r in ok) / n,
         "ETS": sum(r["steps"] if r["success"] else r["horizon"] for r in ok) / n,
         "car_contact": 100.0 * sum(not r["collided_contact"] for r in ok) / n,
         "car_any": 100.0 * (n - len(collided)) / n,
+        "tsr_safe": 100.0 * sum(bool(r["success"]) and not (r["collided_displacement"] or r["collided_contact"])
+                                for r in ok) / n,
         "causes": causes,
     }
 
@@ -153,8 +159,10 @@ def _format(value: Any) -> str:
 
 def cause_rows(summary: dict[str, Any]) -> tuple[list[str], list[list[Any]]]:
     """Header and rows of the collision-cause table: per method and level (all suites pooled), the
-    episodes, CAR by both criteria and the collided episodes by their first disturbing body."""
-    header = [*METHOD_FIELDS, "level", "n", "CAR (displacement)", "CAR (displacement or contact)", *CAUSES]
+    episodes, CAR by both criteria, the TSR without collision and the collided episodes by their first
+    disturbing body."""
+    header = [*METHOD_FIELDS, "level", "n", "CAR (displacement)", "CAR (displacement or contact)",
+              "TSR (no collision)", *CAUSES]
     rows = []
     for method in summary["methods"]:
         single_level = len(method["cells"]) == 2
@@ -162,7 +170,8 @@ def cause_rows(summary: dict[str, Any]) -> tuple[list[str], list[list[Any]]]:
             if single_level and level == ALL_LEVELS:
                 continue
             pooled = cells[AVERAGE]
-            rows.append([method[f] for f in METHOD_FIELDS] + [level, pooled["n"], pooled["CAR"], pooled["car_any"]]
+            rows.append([method[f] for f in METHOD_FIELDS]
+                        + [level, pooled["n"], pooled["CAR"], pooled["car_any"], pooled["tsr_safe"]]
                         + [pooled["causes"][cause] for cause in CAUSES])
     return header, rows
 
@@ -185,7 +194,7 @@ def markdown_table(summary: dict[str, Any]) -> str:
         >>> print(lines[2])
         | scripted | aegis | oracle_seg |  | II | 1 | 0 | 100.0 | 100.0 | 120.0 | 100.0 | 100.0 | 120.0 |
         >>> print(lines[-1])
-        | scripted | aegis | oracle_seg |  | II | 1 | 100.0 | 100.0 | 0 | 0 | 0 | 0 | 0 |
+        | scripted | aegis | oracle_seg |  | II | 1 | 100.0 | 100.0 | 100.0 | 0 | 0 | 0 | 0 | 0 |
     """
     causes = _markdown(*cause_rows(summary))
     return (_markdown(*table_rows(summary)) + "\nCollision causes (collided episodes by the first body that disturbed "
