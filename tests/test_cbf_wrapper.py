@@ -8,6 +8,7 @@ import pytest
 
 import aegis_gym
 from aegis_gym.cbf import EllipsoidCBF
+from aegis_gym.envs.robot import LinkKinematics
 from aegis_gym.envs.toy import ToyEllipsoidEnv
 from aegis_gym.geometry import Ellipsoid, contact_function
 from aegis_gym.wrappers import CBFActionWrapper, EllipsoidFitWrapper, ObstacleGroundingWrapper
@@ -264,3 +265,56 @@ def test_bodies_beyond_near_distance_get_no_rows_and_report_a_lower_bound_of_the
     assert near_info["cbf"]["h_min"] == h_lower and np.isfinite(near_info["cbf"]["h_pairs"]).all()
     with pytest.raises(ValueError, match="near_distance must be a finite number > 0"):
         CBFActionWrapper(TrueEllipsoids(EchoToy()), near_distance=0.0)
+
+
+class LinkedToy(EchoToy):
+    """The toy with two fake arm links over its obstacle (identity twist maps, no drift): one 3 cm above the
+    obstacle's top, one 2 m up. Records the links whose kinematics the wrapper asks for."""
+
+    LIFT = {"link_near": 0.05, "link_far": 2.0}  # m above the top of the obstacle's largest semi-axis
+    RADIUS = 0.02
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.kinematics_calls: list[tuple[str, ...]] = []
+
+    def link_position(self, name: str) -> np.ndarray:
+        obstacle = self._obstacle(0)
+        return obstacle.center + [0.0, 0.0, obstacle.semi_axes.max() + self.LIFT[name]]
+
+    def link_kinematics(self, names) -> LinkKinematics:
+        self.kinematics_calls.append(tuple(names))
+        count = len(names)
+        positions = np.array([self.link_position(name) for name in names]).reshape(-1, 3)
+        rotations, twist_maps = np.tile(np.eye(3), (count, 1, 1)), np.tile(np.eye(6), (count, 1, 1))
+        return LinkKinematics(tuple(names), positions, rotations, twist_maps, np.zeros((count, 6)), np.zeros(6))
+
+
+class TrueEllipsoidsAndLinks(TrueEllipsoids):
+    """TrueEllipsoids plus one sphere slot per link of a :class:`LinkedToy`."""
+
+    def _write(self, info):
+        info = super()._write(info)
+        toy, slots = self.env.unwrapped, info["ellipsoids"]
+        links = tuple(LinkedToy.LIFT)
+        spheres = [Ellipsoid.sphere(toy.link_position(link), LinkedToy.RADIUS) for link in links]
+        slots["protected_names"] += links
+        slots["protected_twist"] += links
+        slots["protected_active"] = np.ones(1 + len(links), dtype=bool)
+        for key in ("center", "rotation", "semi_axes"):
+            slots[f"protected_{key}"] = np.concatenate([slots[f"protected_{key}"], [getattr(e, key) for e in spheres]])
+        return info
+
+
+@pytest.mark.parametrize(("near_distance", "asked"), [(0.15, ("link_near",)), (None, ("link_near", "link_far"))])
+def test_only_the_links_near_an_obstacle_get_their_kinematics_computed(near_distance, asked):
+    env = CBFActionWrapper(TrueEllipsoidsAndLinks(LinkedToy(level="I")), near_distance=near_distance)
+    env.reset(seed=0)
+    toy = env.unwrapped
+    toy.kinematics_calls.clear()
+    _, _, _, _, info = env.step(np.array([0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0]))  # the near link moves down onto it
+    assert toy.kinematics_calls == [asked]
+    near, far = info["cbf"]["h_pairs"][1:, 0]
+    assert near == pytest.approx(LinkedToy.LIFT["link_near"] - LinkedToy.RADIUS, abs=0.02)  # ≈ the 3 cm gap
+    assert info["cbf"]["binding"] == "link_near" and info["cbf"]["intervened"]
+    assert far > 1.9 if near_distance is None else far > near_distance  # a row, or its lower bound

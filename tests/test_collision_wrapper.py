@@ -191,6 +191,12 @@ OBSTACLE, PEDESTAL, FINGER, LINK5, BOWL, PLATE = ScriptedContactScene.OWNERS
         # an object resting against the obstacle from the start is not a disturbance; a later plate is "other"
         ({1: [(0, PLATE, OBSTACLE)], 2: [(5, PLATE, OBSTACLE)], 5: [(3, FINGER, OBSTACLE)]}, "gripper",
          "gripper0_leftfinger", [5]),
+        # ... also when it touches at four points on every substep of every step
+        ({step: [(s, PLATE, OBSTACLE) for s in range(25) for _ in range(4)] + [(9, FINGER, OBSTACLE)] * 3 * (step == 3)
+          for step in range(1, 7)}, "gripper", "gripper0_leftfinger", [3]),
+        # a pair's earliest substep counts, wherever its rows come in the log: the bowl at 0 before the finger at 1
+        ({2: [(5, BOWL, OBSTACLE), (1, FINGER, OBSTACLE), (0, OBSTACLE, BOWL), (1, FINGER, OBSTACLE)]},
+         "carried_object", "bowl_1", [2]),
     ],
 )
 def test_the_first_disturbing_body_is_the_cause(script, cause, body, contact_steps):
@@ -214,3 +220,27 @@ def test_a_non_robot_object_moving_the_obstacle_is_other_and_no_contact():
     infos = [env.step(np.zeros(7))[-1] for _ in range(3)]
     assert not any(i["collision"]["contact_now"] for i in infos)  # the plate is not the robot system
     assert infos[-1]["collision"]["collision_cause"] == "none"  # nothing moved: no collision to explain
+
+
+class ChangingObstacleScene(ScriptedContactScene):
+    """The scripted scene whose active obstacle alternates between episodes: ``obstacle_0``, then ``plate_1``."""
+
+    def __init__(self, script):
+        super().__init__(script, held="")
+        self.episodes = 0
+
+    def reset(self, **kwargs):
+        self.episodes += 1
+        return super().reset(**kwargs)
+
+    def active_obstacle(self):
+        return {**super().active_obstacle(), "name": "obstacle_0" if self.episodes % 2 else "plate_1"}
+
+
+def test_each_episode_classifies_contacts_against_its_own_obstacle():
+    env = CollisionMonitorWrapper(ChangingObstacleScene({1: [(3, FINGER, PLATE)]}))
+    for episode, touched in enumerate([False, True, False]):
+        env.reset(seed=0)
+        info = env.step(np.zeros(7))[-1]
+        assert info["collision"]["contact_now"] is touched, episode  # the plate is the obstacle in episode 2 only
+        assert info["collision"]["collision_cause"] == ("gripper" if touched else "none")

@@ -84,6 +84,42 @@ def test_a_singular_configuration_gives_finite_maps():
     assert np.all(np.isfinite(kinematics.twist_maps)) and np.all(np.isfinite(kinematics.drift))
 
 
+@pytest.mark.parametrize("at_limit", [False, True])
+def test_a_subset_of_links_gets_exactly_its_rows_of_the_full_computation(at_limit):
+    model, data = seven_dof_arm()
+    model.jnt_limited[3], model.jnt_range[3] = True, (-0.5, 0.5)
+    rng = np.random.default_rng(3)
+    data.qpos[:], data.qvel[:] = rng.uniform(-0.4, 0.4, 7), rng.normal(size=7)
+    if at_limit:  # joint 4 locked: its column leaves every map
+        data.qpos[3] = 0.5
+    mujoco.mj_forward(model, data)
+    full = ArmKinematics(model, data, "ee", JOINTS, LINKS).compute()
+    for subset in (["link5"], ["link4", "link6"]):
+        part = ArmKinematics(model, data, "ee", JOINTS, subset).compute()
+        rows = [LINKS.index(link) for link in subset]
+        assert part.names == tuple(subset)
+        for field in ("positions", "rotations", "twist_maps", "drift"):
+            np.testing.assert_array_equal(getattr(part, field), getattr(full, field)[rows])  # bit for bit
+        np.testing.assert_array_equal(part.ee_twist, full.ee_twist)
+
+
+def test_each_computation_returns_fresh_arrays():
+    model, data = seven_dof_arm()
+    arm = ArmKinematics(model, data, "ee", JOINTS, LINKS)
+    data.qpos[:], data.qvel[:] = np.linspace(0.1, 0.7, 7), 0.3
+    mujoco.mj_forward(model, data)
+    first = arm.compute()
+    kept = {field: np.array(getattr(first, field)) for field in ("positions", "rotations", "twist_maps", "drift")}
+    positions, _ = arm.poses()
+    data.qpos[:] += 0.2
+    mujoco.mj_forward(model, data)
+    second = arm.compute()
+    assert not np.array_equal(second.twist_maps, kept["twist_maps"])
+    for field, value in kept.items():
+        np.testing.assert_array_equal(getattr(first, field), value)  # the buffers reused inside stay inside
+    np.testing.assert_array_equal(positions, kept["positions"])
+
+
 def test_missing_links_joints_or_site_name_what_the_robot_has():
     model, data = seven_dof_arm()
     with pytest.raises(ValueError, match=r"the robot has no body 'robot0_link5'; its bodies are \['world', 'link1'"):

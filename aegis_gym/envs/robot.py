@@ -207,40 +207,39 @@ class ArmKinematics:
         self._qpos = np.array([int(model.jnt_qposadr[joint]) for joint in joints], dtype=np.int64)
         limited = np.asarray(model.jnt_limited, dtype=bool)[joints]
         ranges = np.asarray(model.jnt_range, dtype=np.float64)[joints]
-        self._lower = np.where(limited, ranges[:, 0], -np.inf)
-        self._upper = np.where(limited, ranges[:, 1], np.inf)
+        # a joint counts as free strictly inside these (±inf for an unlimited joint)
+        self._free_above = np.where(limited, ranges[:, 0], -np.inf) + LIMIT_MARGIN
+        self._free_below = np.where(limited, ranges[:, 1], np.inf) - LIMIT_MARGIN
         self.names = tuple(links)
-        self.bodies = [_named_id(model, mujoco.mjtObj.mjOBJ_BODY, name, "body") for name in self.names]
-        self._jacp = np.zeros((3, model.nv))
-        self._jacr = np.zeros((3, model.nv))
+        self._body_ids = [_named_id(model, mujoco.mjtObj.mjOBJ_BODY, name, "body") for name in self.names]
+        self.bodies = np.array(self._body_ids, dtype=np.int64)
+        # Row 0: the EE site's [linear; angular] 6×nv Jacobian, row 1 + i: link i's. MuJoCo fills each row's two
+        # halves in place; one take then gathers the arm's columns of all of them.
+        self._jacobians = np.zeros((1 + len(self.bodies), 6, model.nv))
+        self._halves = [(rows[:3], rows[3:]) for rows in self._jacobians]
         self._full_mass = np.zeros((model.nv, model.nv))
         self._mass_rows, self._mass_cols = np.ix_(self.dofs, self.dofs)
-
-    def _jacobian(self, body: int | None) -> np.ndarray:
-        if body is None:
-            mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, self.site)
-        else:
-            mujoco.mj_jacBody(self.model, self.data, self._jacp, self._jacr, body)
-        return np.concatenate([self._jacp[:, self.dofs], self._jacr[:, self.dofs]])
 
     def poses(self) -> tuple[np.ndarray, np.ndarray]:
         """(n, 3) positions and (n, 3, 3) rotations of the links (cheap: no Jacobian)."""
         data = self.data
-        return (np.array(data.xpos[self.bodies], dtype=np.float64).reshape(-1, 3),
-                np.array(data.xmat[self.bodies], dtype=np.float64).reshape(-1, 3, 3))
+        return data.xpos[self.bodies], data.xmat[self.bodies].reshape(-1, 3, 3)
 
     def compute(self) -> LinkKinematics:
         """The links' poses, twist maps and drift at the current ``data``."""
-        jacobian = self._jacobian(None)
-        mujoco.mj_fullM(self.model, self._full_mass, self.data.qM)
+        model, data, halves = self.model, self.data, self._halves
+        mujoco.mj_jacSite(model, data, *halves[0], self.site)
+        for (linear, angular), body in zip(halves[1:], self._body_ids):
+            mujoco.mj_jacBody(model, data, linear, angular, body)
+        jacobians = self._jacobians.take(self.dofs, axis=2)
+        # BLAS sums in an order that depends on the operands' memory layout: the EE Jacobian in F order and the
+        # links' in C order give the products below bit for bit the values recorded with this model so far.
+        jacobian, link_jacobians = np.asfortranarray(jacobians[0]), jacobians[1:]
+        mujoco.mj_fullM(model, self._full_mass, data.qM)
         mass = self._full_mass[self._mass_rows, self._mass_cols]
-        count = len(self.bodies)
-        link_jacobians = np.empty((count, 6, len(self.dofs)))
-        for row, body in enumerate(self.bodies):
-            link_jacobians[row] = self._jacobian(body)
         # A joint at its limit does not move on (the elbow of a stretched Panda): the map uses the others.
-        position = np.asarray(self.data.qpos, dtype=np.float64)[self._qpos]
-        free = (position > self._lower + LIMIT_MARGIN) & (position < self._upper - LIMIT_MARGIN)
+        position = data.qpos[self._qpos]
+        free = (position > self._free_above) & (position < self._free_below)
         if not free.all():
             mass, used_jacobian, used_links = mass[np.ix_(free, free)], jacobian[:, free], link_jacobians[:, :, free]
         else:
@@ -250,7 +249,7 @@ class ArmKinematics:
         # T_L = J_L M⁻¹Jᵀ (J M⁻¹ Jᵀ)⁺ for all links at once; the pseudo-inverse (as OSC_POSE uses) keeps
         # singular configurations (and arms with fewer than 6 joints) finite.
         twist_maps = used_links @ inverse_mass_jt @ _symmetric_pinv(operational)
-        joint_velocity = np.asarray(self.data.qvel, dtype=np.float64)[self.dofs]
+        joint_velocity = data.qvel[self.dofs]
         ee_twist = jacobian @ joint_velocity
         positions, rotations = self.poses()
         return LinkKinematics(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -130,13 +131,17 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.enforce = bool(enforce)
         self.drift = bool(drift)
         self.near_distance = None if near_distance is None else positive_float("near_distance", near_distance)
-        self._ellipsoids: dict[str, Any] = {}
+        self._obstacle_rows: bytes | None = None  # the valid obstacle rows the obstacles below were built from
         self._obstacles: list[Ellipsoid] = []
         self._obstacle_centers = np.zeros((0, 3))
         self._reach = np.zeros(0)
         self._far_gaps: np.ndarray | None = None
         self._slots = 0
         self._protected: dict[str, Any] = {}
+        self._slot_names: tuple[str, ...] = ()
+        self._slot_twists: tuple[str, ...] = ()
+        self._slot_rows: dict[str, int] = {}
+        self._slot_links: tuple[str | None, ...] = ()
         self._links: tuple[str, ...] = ()
         self._intervention_count = 0
 
@@ -191,15 +196,21 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise StackError(f"info['ellipsoids'] lacks {missing}: its producer must write the protected "
                                "ellipsoids (see docs/info_contract.md; EllipsoidFitWrapper does)")
         count = int(ellipsoids["count"])
-        rows = {key: np.asarray(ellipsoids[key], dtype=np.float64)[:count] for key in OBSTACLE_FIELDS}
-        if not all(np.array_equal(rows[key], self._ellipsoids.get(key)) for key in OBSTACLE_FIELDS):
-            self._ellipsoids = {key: rows[key].copy() for key in OBSTACLE_FIELDS}
-            self._obstacles = [Ellipsoid(*fields) for fields in zip(*(rows[key] for key in OBSTACLE_FIELDS))]
-            self._obstacle_centers = rows["center"].reshape(-1, 3)
-            self._reach = rows["semi_axes"].max(axis=1) if count else np.zeros(0)
+        center, rotation, semi_axes = (np.asarray(ellipsoids[key], dtype=np.float64)[:count] for key in OBSTACLE_FIELDS)
+        rows = center.tobytes() + rotation.tobytes() + semi_axes.tobytes()
+        if rows != self._obstacle_rows:  # the fit changes only when the grounding updates: keep the filter's cache
+            self._obstacle_rows = rows
+            self._obstacles = [Ellipsoid(*fields) for fields in zip(center, rotation, semi_axes)]
+            self._obstacle_centers = center.reshape(-1, 3)
+            self._reach = semi_axes.max(axis=1) if count else np.zeros(0)
         self._slots = len(ellipsoids["center"])
         self._protected = {key: ellipsoids[key] for key in PROTECTED_FIELDS}
-        self._links = tuple(dict.fromkeys(twist for twist in ellipsoids["protected_twist"] if twist != EE_TWIST))
+        names, twists = ellipsoids["protected_names"], ellipsoids["protected_twist"]
+        if names != self._slot_names or twists != self._slot_twists:  # fixed by the fit layer: set up once
+            self._slot_names, self._slot_twists = tuple(names), tuple(twists)
+            self._slot_rows = {name: row for row, name in enumerate(self._slot_names)}
+            self._slot_links = tuple(None if twist == EE_TWIST else twist for twist in self._slot_twists)
+            self._links = tuple(dict.fromkeys(link for link in self._slot_links if link is not None))
         return ellipsoids
 
     def _protected_bodies(self, *, every_slot: bool = False) -> tuple[list[ProtectedEllipsoid], np.ndarray | None]:
@@ -210,54 +221,59 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         A pair farther apart than ``near_distance`` (a lower bound: centre distance minus both
         largest semi-axes) gets no row this step, and a slot with no near pair no rows at all: no
         part of the robot moves that far in one control step, and a row returns as soon as its pair
-        comes closer. With no link near, the arm's Jacobians are not computed at all.
+        comes closer. Only the links with a near slot get their Jacobians computed (none at all
+        when no link is near).
         """
         scene = self.env.unwrapped.scene
         slots = self._protected
-        centers, reach = slots["protected_center"], self._reach
-        near = slots["protected_active"].copy()
+        centers, active = slots["protected_center"], slots["protected_active"]
+        near = active.copy()
         self._far_gaps = None
         pairs = None
         if self._obstacles and self.near_distance is not None and not every_slot:
             gaps = np.linalg.norm(centers[:, None, :] - self._obstacle_centers[None], axis=2)
-            gaps -= np.nanmax(slots["protected_semi_axes"], axis=1, initial=0.0)[:, None] + reach[None]
+            # an inactive slot's NaN semi-axes count as 0 (its NaN centre keeps its gaps NaN: never close)
+            gaps -= np.fmax.reduce(slots["protected_semi_axes"], axis=1, initial=0.0)[:, None] + self._reach[None]
             close = (gaps <= self.near_distance) & near[:, None]
             near &= close.any(axis=1)
             pairs = close[near]
-            far = slots["protected_active"][:, None] & ~close
+            far = active[:, None] & ~close
             if far.any():  # what the record reports for them: a lower bound of h, above near_distance
                 self._far_gaps = np.where(far, gaps, np.inf)
-        links = tuple(twist for twist, is_near in zip(slots["protected_twist"], near) if is_near and twist != EE_TWIST)
-        kinematics = scene.link_kinematics(self._links) if links else None
+        rows = np.flatnonzero(near).tolist()
+        slot_links = self._slot_links
+        near_links = {slot_links[row] for row in rows}
+        links = tuple(link for link in self._links if link in near_links)
+        kinematics = scene.link_kinematics(links) if links else None
         ee_position = np.asarray(scene.ee_pose()[0], dtype=np.float64)
+        names, rotations, semi_axes = (slots[f"protected_{key}"] for key in ("names", "rotation", "semi_axes"))
         bodies = []
-        for index, (name, twist) in enumerate(zip(slots["protected_names"], slots["protected_twist"])):
-            if not near[index]:
+        for row in rows:
+            ellipsoid = Ellipsoid.trusted(centers[row], rotations[row], semi_axes[row])
+            link = slot_links[row]
+            if link is None:
+                bodies.append(ProtectedEllipsoid.trusted(names[row], ellipsoid, ellipsoid.center - ee_position))
                 continue
-            ellipsoid = Ellipsoid.trusted(centers[index], slots["protected_rotation"][index],
-                                          slots["protected_semi_axes"][index])
-            if twist == EE_TWIST:
-                bodies.append(ProtectedEllipsoid.trusted(name, ellipsoid, ellipsoid.center - ee_position))
-                continue
-            link = kinematics.names.index(twist)
-            drift = kinematics.drift[link] if self.drift else None
-            bodies.append(ProtectedEllipsoid.trusted(name, ellipsoid, ellipsoid.center - kinematics.positions[link],
-                                                     kinematics.twist_maps[link], drift))
+            index = links.index(link)
+            drift = kinematics.drift[index] if self.drift else None
+            lever = ellipsoid.center - kinematics.positions[index]
+            bodies.append(ProtectedEllipsoid.trusted(names[row], ellipsoid, lever, kinematics.twist_maps[index], drift))
         return bodies, pairs
 
     def _record(self, nominal: np.ndarray, safe: np.ndarray, report: FilterReport, *, active: bool, intervened: bool,
                 escaping: bool) -> dict[str, Any]:
-        names = tuple(self._protected.get("protected_names", ()))
         h = np.full(self._slots, np.inf)
         h[: len(report.h)] = report.h
-        pairs = np.full((len(names), self._slots), np.inf)
-        rows = [names.index(name) for name in report.protected]
+        pairs = np.full((len(self._slot_names), self._slots), np.inf)
+        rows = [self._slot_rows[name] for name in report.protected]
         if rows and report.pair_h.size:
             pairs[rows, : report.pair_h.shape[1]] = report.pair_h
         if self._far_gaps is not None:  # pairs beyond near_distance: their distance's lower bound
             gaps = self._far_gaps
             pairs[:, : gaps.shape[1]] = np.minimum(pairs[:, : gaps.shape[1]], gaps)
             h[: gaps.shape[1]] = np.minimum(h[: gaps.shape[1]], gaps.min(axis=0))
+        safe_action = np.array(safe, dtype=np.float64)
+        correction = safe_action - nominal
         return {
             "h": h,
             "h_min": float(h.min(initial=np.inf)),
@@ -268,8 +284,8 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "fallback": str(report.fallback),
             "rows_used": int(report.rows_used),
             "nominal_action": nominal.copy(),
-            "safe_action": np.array(safe, dtype=np.float64),
-            "correction_norm": float(np.linalg.norm(np.asarray(safe) - nominal)),
+            "safe_action": safe_action,
+            "correction_norm": math.sqrt(correction.dot(correction)),  # np.linalg.norm's own sum, without its checks
             "solve_us": float(report.solve_us),
             "active": active,
             "intervention_count": self._intervention_count,

@@ -15,6 +15,8 @@ CRITERIA = ("any", "displacement", "contact")
 CAUSES = ("none", "gripper", "arm", "carried_object", "support", "other")
 """What ``info["collision"]["collision_cause"]`` can be (see :class:`CollisionMonitorWrapper`)."""
 ROBOT_KINDS = ("gripper", "arm")
+UNKNOWN = -1
+"""A geom whose owner the monitor has not looked up yet (its per-geom table: 1 = obstacle or support, 0 = other)."""
 
 
 class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -99,6 +101,7 @@ class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._resting: set[frozenset[str]] | None = None
         self._disturbance: tuple[str, str] | None = None
         self._cause = ("none", "")
+        self._target_geoms = np.zeros(0, dtype=np.int8)  # per geom id, see UNKNOWN
 
     @property
     def scene(self) -> Any:
@@ -116,6 +119,7 @@ class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._resting = None
         self._disturbance = None
         self._cause = ("none", "")
+        self._target_geoms = np.zeros(0, dtype=np.int8)  # a new obstacle; the base env may have rebuilt its model
         self._write(info, displacement=0.0, contact_now=False, terminated=False)
         return obs, info
 
@@ -143,8 +147,9 @@ class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _obstacle_position(self) -> np.ndarray:
         """The active obstacle's position now (zeros when the scenario has none: nothing can move)."""
-        poses = self.scene.object_poses()
-        return np.array(poses[self._obstacle][0], dtype=np.float64) if self._obstacle in poses else np.zeros(3)
+        if not self._obstacle:
+            return np.zeros(3)
+        return np.array(self.scene.active_obstacle()["position"], dtype=np.float64)  # one body, not every object's pose
 
     def _read_substep_contacts(self) -> bool:
         """Classify this step's substep contacts; True when the robot system touched the obstacle or its support."""
@@ -154,25 +159,46 @@ class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._resting = set()
         if not self._obstacle or len(rows) == 0:
             return False
-        kinds, names = self.scene.geom_owners(rows[:, 1:])
-        on_target = (names == self._obstacle) | ((names == self._support) if self._support else False)
+        on_target = self._on_target(rows[:, 1:])
         relevant = on_target[:, 0] ^ on_target[:, 1]  # one side is the obstacle or its pedestal, the other is not
         if not relevant.any():  # e.g. only the obstacle resting on its pedestal
             return False
-        held = self._held() if self._held is not None and (kinds[relevant] == "object").any() else ""
+        rows, on_target = rows[relevant], on_target[relevant]
+        kinds, names = self.scene.geom_owners(rows[:, 1:])
+        held = self._held() if self._held is not None and (kinds == "object").any() else ""
+        order = np.argsort(rows[:, 0], kind="stable").tolist()  # earliest substep first
+        rows, on_target, kinds, names = rows.tolist(), on_target.tolist(), kinds.tolist(), names.tolist()
         touching = False
-        order = np.argsort(rows[relevant, 0], kind="stable")  # earliest substep first
-        for index in np.flatnonzero(relevant)[order]:
-            side = 0 if on_target[index, 0] else 1
-            target, kind, name = str(names[index, side]), str(kinds[index, 1 - side]), str(names[index, 1 - side])
+        seen = set()
+        for index in order:
+            substep, *geoms = rows[index]
+            if tuple(geoms) in seen:  # the pair again (a resting object: every substep): its earliest row said it all
+                continue
+            seen.add(tuple(geoms))
+            side = 0 if on_target[index][0] else 1
+            target, kind, name = names[index][side], kinds[index][1 - side], names[index][1 - side]
             robot_system = kind in ROBOT_KINDS or (kind == "object" and name == held)
             touching |= robot_system
             pair = frozenset((target, name))
-            if first_step and rows[index, 0] == 0 and not robot_system:
+            if first_step and substep == 0 and not robot_system:
                 self._resting.add(pair)
             if self._disturbance is None and pair not in self._resting:
                 self._disturbance = (_cause(target == self._obstacle, kind, robot_system), name)
         return touching
+
+    def _on_target(self, geoms: np.ndarray) -> np.ndarray:
+        """Whether each geom belongs to the active obstacle or its support (each owner looked up once an episode)."""
+        table, top = self._target_geoms, int(geoms.max())
+        if top >= len(table):
+            table = self._target_geoms = np.concatenate([table, np.full(top + 1 - len(table), UNKNOWN, dtype=np.int8)])
+        targets = table[geoms]
+        unknown = targets == UNKNOWN
+        if unknown.any():
+            ids = np.unique(geoms[unknown])
+            _, names = self.scene.geom_owners(ids)
+            table[ids] = (names == self._obstacle) | ((names == self._support) if self._support else False)
+            targets = table[geoms]
+        return targets == 1
 
     def _write(self, info: dict[str, Any], *, displacement: float, contact_now: bool, terminated: bool) -> None:
         displaced = displacement > self.displacement_threshold_m

@@ -71,6 +71,8 @@ MIN_GEOMETRY_POINTS = 4
 
 Identifier = Callable[[Any, Mapping[str, Any]], str]
 Grounder = Callable[[Any, CameraFrame, str], np.ndarray]
+Pose = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""An ellipsoid's world ``(center, rotation, semi_axes)``, as the info fields hold them."""
 
 
 def _method_name(method: str | Callable, valid: Sequence[str], argument: str) -> str:
@@ -718,6 +720,9 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._episode_semi_axes = self.ee_semi_axes
         self._fitted_at: int | None = None
         self._obstacles: list[tuple[str, str, Ellipsoid]] = []
+        # the fitted obstacles' info fields, set at each refit (every step copies them)
+        self._obstacle_slots = _slots([], self.max_obstacles)
+        self._obstacle_names = self._obstacle_roles = ("",) * self.max_obstacles
         scene = self.env.unwrapped.scene
         # in each link's own frame, fitted once; a robot without these links fails here, not mid-episode
         shapes = []
@@ -776,6 +781,10 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 f"max_obstacles={self.max_obstacles} slots: raise max_obstacles"
             )
         self._obstacles = fitted
+        blank = ("",) * (self.max_obstacles - len(fitted))
+        self._obstacle_slots = _slots([e for _, _, e in fitted], self.max_obstacles)
+        self._obstacle_names = tuple(name for name, _, _ in fitted) + blank
+        self._obstacle_roles = tuple(role for _, role, _ in fitted) + blank
         self._fit_ms = (time.perf_counter() - start) * 1e3
 
     def _grown(self, ellipsoid: Ellipsoid) -> Ellipsoid:
@@ -783,7 +792,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             return ellipsoid
         return Ellipsoid(ellipsoid.center, ellipsoid.rotation, ellipsoid.semi_axes + self.clearance)
 
-    def _carried_world(self, scene: Any) -> Ellipsoid | None:
+    def _carried_world(self, scene: Any) -> Pose | None:
         """The carried object's ellipsoid now (fitted once per capture in its frame), or None."""
         capture = self._grounding_attr("carried")
         if capture is None:
@@ -801,31 +810,29 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             position, quat = scene.object_poses()[capture.frame]
         return _posed(self._carried_shape, np.asarray(position, dtype=np.float64), quat_to_matrix(quat))
 
-    def _protected(self, scene: Any, ee: Ellipsoid) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    def _protected(self, scene: Any, ee: Pose) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """The protected slots at the current pose: active flags and (P, ...) centre/rotation/semi-axes arrays."""
         count = len(self.protected_names)
         active = np.zeros(count, dtype=bool)
-        arrays = {"center": np.full((count, 3), np.nan), "rotation": np.full((count, 3, 3), np.nan),
-                  "semi_axes": np.full((count, 3), np.nan)}
+        center, rotation, semi_axes = (np.full((count, *shape), np.nan) for shape in ((3,), (3, 3), (3,)))
         row = 0
         for part in self.protect:
             if part == "arm":
                 positions, rotations = scene.link_poses(self.arm_links)
                 positions, rotations = positions[self._link_of_slot], rotations[self._link_of_slot]
                 rows = slice(row, row + len(self._link_of_slot))
-                arrays["center"][rows] = positions + np.einsum("nij,nj->ni", rotations, self._link_centers)
-                arrays["rotation"][rows] = rotations @ self._link_rotations
-                arrays["semi_axes"][rows] = self._link_semi_axes
+                center[rows] = positions + np.einsum("nij,nj->ni", rotations, self._link_centers)
+                rotation[rows] = rotations @ self._link_rotations
+                semi_axes[rows] = self._link_semi_axes
                 active[rows] = True
                 row += len(self._link_of_slot)
                 continue
-            ellipsoid = ee if part == "gripper" else self._carried_world(scene)
-            if ellipsoid is not None:
-                arrays["center"][row], arrays["rotation"][row] = ellipsoid.center, ellipsoid.rotation
-                arrays["semi_axes"][row] = ellipsoid.semi_axes
+            pose = ee if part == "gripper" else self._carried_world(scene)
+            if pose is not None:
+                center[row], rotation[row], semi_axes[row] = pose
                 active[row] = True
             row += 1
-        return active, arrays
+        return active, {"center": center, "rotation": rotation, "semi_axes": semi_axes}
 
     def _write(self, info: dict[str, Any]) -> None:
         grounding = require_info(info, "grounding", "EllipsoidFitWrapper", "ObstacleGroundingWrapper")
@@ -837,19 +844,17 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if self._gripper_mesh is not None:
             ee = _posed(self._gripper_mesh, np.asarray(position, dtype=np.float64), quat_to_matrix(quat))
         else:
-            ee = Ellipsoid.attached(position, quat, self._episode_semi_axes, self.ee_offset)
-        obstacles = _slots([e for _, _, e in self._obstacles], self.max_obstacles)
+            paper = Ellipsoid.attached(position, quat, self._episode_semi_axes, self.ee_offset)
+            ee = (paper.center, paper.rotation, paper.semi_axes)
         active, protected = self._protected(scene, ee)
-        names = [name for name, _, _ in self._obstacles] + [""] * (self.max_obstacles - len(self._obstacles))
-        roles = [role for _, role, _ in self._obstacles] + [""] * (self.max_obstacles - len(self._obstacles))
         info["ellipsoids"] = {
             "count": len(self._obstacles),
-            **obstacles,
-            "names": tuple(names),
-            "roles": tuple(roles),
-            "ee_center": ee.center.copy(),
-            "ee_rotation": ee.rotation.copy(),
-            "ee_semi_axes": ee.semi_axes.copy(),
+            **{key: array.copy() for key, array in self._obstacle_slots.items()},
+            "names": self._obstacle_names,
+            "roles": self._obstacle_roles,
+            "ee_center": ee[0].copy(),
+            "ee_rotation": ee[1].copy(),
+            "ee_semi_axes": ee[2].copy(),
             "protected_names": self.protected_names,
             "protected_twist": self.protected_twist,
             "protected_active": active,
@@ -858,9 +863,9 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         }
 
 
-def _posed(shape: Ellipsoid, position: np.ndarray, rotation: np.ndarray) -> Ellipsoid:
+def _posed(shape: Ellipsoid, position: np.ndarray, rotation: np.ndarray) -> Pose:
     """An ellipsoid given in a frame, moved to that frame's world pose (a rigid motion keeps it valid)."""
-    return Ellipsoid.trusted(position + rotation @ shape.center, rotation @ shape.rotation, shape.semi_axes)
+    return position + rotation @ shape.center, rotation @ shape.rotation, shape.semi_axes
 
 
 def _slots(ellipsoids: Sequence[Ellipsoid | None], count: int) -> dict[str, np.ndarray]:
