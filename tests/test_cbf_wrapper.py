@@ -30,6 +30,7 @@ CBF_TYPES = {
     "intervention_count": int,
     "escaping": bool,
     "escape_count": int,
+    "disturbance": np.ndarray,
     "enforced": bool,
 }
 
@@ -221,7 +222,32 @@ def test_spaces_unchanged_and_arguments_recorded():
     assert env.spec.additional_wrappers[-1].kwargs == {
         "mode": "translational", "alpha": 4.0, "k": 10.0, "gain": 0.2, "dt": 0.05, "enforce": True, "margin": 0.0,
         "rotation": "keep", "drift": True, "escape": None, "rotation_rate": 10.0, "near_distance": 0.15,
+        "observer": None,
     }
+
+
+def test_the_observer_reports_the_motion_the_model_does_not_explain_and_feeds_it_to_the_rows():
+    toy_kwargs = {"level": "II", "speed": 0.25, "angular_speed": 2.5}  # 0.25 of the model's 1 m/s and 10 rad/s
+    plain = CBFActionWrapper(TrueEllipsoids(ToyEllipsoidEnv(**toy_kwargs)))
+    tracked = CBFActionWrapper(TrueEllipsoids(ToyEllipsoidEnv(**toy_kwargs)), observer={"tracking_ratio": 0.25})
+    slow = CBFActionWrapper(TrueEllipsoids(ToyEllipsoidEnv(**toy_kwargs)), observer={"tracking_ratio": 0.5})
+    infos = [env.reset(seed=1)[1] for env in (plain, tracked, slow)]
+    assert all(np.array_equal(info["cbf"]["disturbance"], np.zeros(6)) for info in infos)
+    previous = None
+    for _ in range(40):
+        nominal = plain.unwrapped.nominal_action()
+        infos = [env.step(nominal)[4]["cbf"] for env in (plain, tracked, slow)]
+        # tracked as modelled: no disturbance, the same actions as without the observer
+        np.testing.assert_allclose(infos[1]["disturbance"], 0.0, atol=1e-9)
+        np.testing.assert_allclose(infos[1]["safe_action"], infos[0]["safe_action"], atol=1e-9)
+        if previous is not None:  # at half the assumed ratio the end effector made half the model's twist
+            expected = -0.5 * np.concatenate([previous[:3], 10.0 * previous[3:6]])
+            np.testing.assert_allclose(infos[2]["disturbance"], expected, atol=1e-9)
+        else:
+            np.testing.assert_array_equal(infos[2]["disturbance"], np.zeros(6))
+        previous = infos[2]["safe_action"]
+        assert infos[1]["h_min"] >= 0.0
+    assert np.abs(infos[2]["disturbance"]).max() > 0.0
 
 
 def test_bad_construction_raises():
@@ -233,6 +259,10 @@ def test_bad_construction_raises():
         CBFActionWrapper(ToyEllipsoidEnv(), alpha=0.0)
     with pytest.raises(TypeError, match="enforce must be a bool"):
         CBFActionWrapper(ToyEllipsoidEnv(), enforce="no")
+    with pytest.raises(TypeError, match="observer must be a dict"):
+        CBFActionWrapper(ToyEllipsoidEnv(), observer=True)
+    with pytest.raises(ValueError, match="tracking_ratio"):
+        CBFActionWrapper(ToyEllipsoidEnv(), observer={"tracking_ratio": -1.0})
 
 
 def test_bad_action_shape_raises():

@@ -11,6 +11,7 @@ import numpy as np
 from aegis_gym.cbf import EllipsoidCBF, FilterReport, ProtectedEllipsoid, barrier
 from aegis_gym.cbf.escape import StallEscape
 from aegis_gym.cbf.filter import ROTATION_RATE
+from aegis_gym.cbf.observer import TrackingObserver
 from aegis_gym.envs.actions import clip_pose_action
 from aegis_gym.checks import positive_float
 from aegis_gym.errors import StackError
@@ -77,6 +78,11 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             defaults: after 10 blocked steps, steer the reference up over the obstacle), or
             ``None`` (the paper's filter: a blocked policy stays blocked). The sent action is
             always the filter's certified one.
+        observer: keyword arguments of :class:`aegis_gym.cbf.observer.TrackingObserver` other than
+            ``dt`` and ``rotation_rate`` (``{}`` = its defaults, ``tracking_ratio`` 0.25): the end
+            effector's measured twist that the last applied action does not explain becomes the
+            drift of the bodies riding on it (gripper, carried object); ``None`` (the paper's
+            filter): the command is taken as the motion.
 
     Raises:
         TypeError: the action space is not a (7,) Box, the env has no scene interface, or
@@ -111,6 +117,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         escape: dict[str, Any] | None = None,
         rotation_rate: float = ROTATION_RATE,
         near_distance: float | None = NEAR_DISTANCE,
+        observer: dict[str, Any] | None = None,
     ) -> None:
         require_pose_actions(env, "CBFActionWrapper")
         require_scene(env, "CBFActionWrapper")
@@ -123,9 +130,12 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if escape is not None and not isinstance(escape, dict):
             raise TypeError(f"escape must be a dict of StallEscape arguments or None, got {escape!r}")
         self.escape = None if escape is None else StallEscape(**escape)
+        if observer is not None and not isinstance(observer, dict):
+            raise TypeError(f"observer must be a dict of TrackingObserver arguments or None, got {observer!r}")
+        self.observer = None if observer is None else TrackingObserver(dt=dt, rotation_rate=rotation_rate, **observer)
         gym.utils.RecordConstructorArgs.__init__(
             self, mode=mode, alpha=alpha, k=k, gain=gain, dt=dt, enforce=enforce, margin=margin, rotation=rotation,
-            drift=drift, escape=escape, rotation_rate=rotation_rate, near_distance=near_distance,
+            drift=drift, escape=escape, rotation_rate=rotation_rate, near_distance=near_distance, observer=observer,
         )
         gym.Wrapper.__init__(self, env)
         self.enforce = bool(enforce)
@@ -154,6 +164,8 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._intervention_count = 0
         if self.escape is not None:
             self.escape.reset()
+        if self.observer is not None:
+            self.observer.reset()
         protected, _ = self._protected_bodies(every_slot=True)
         pairs = np.array([[barrier(body.ellipsoid, obstacle, _initial_z(body.ellipsoid, obstacle)).h
                            for obstacle in self._obstacles] for body in protected]).reshape(len(protected),
@@ -172,8 +184,9 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         active = bool(self._obstacles)
         escaping = self.escape is not None and self.escape.active
         reference = self.escape.reference(nominal) if escaping else nominal
+        disturbance = self._disturbance()
         if active:
-            bodies, pairs = self._protected_bodies()
+            bodies, pairs = self._protected_bodies(disturbance=disturbance)
             safe, report = self.filter.filter_protected(reference, bodies, self._obstacles, pairs)
         else:
             self._far_gaps = None
@@ -182,10 +195,21 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self.escape.update(nominal, safe, intervened=report.intervened)
         intervened = bool(report.intervened) or escaping
         self._intervention_count += intervened
-        obs, reward, terminated, truncated, info = self.env.step(safe if self.enforce else nominal)
+        applied = safe if self.enforce else nominal
+        if self.observer is not None:
+            self.observer.applied(applied)
+        obs, reward, terminated, truncated, info = self.env.step(applied)
         self._read(info)
-        info["cbf"] = self._record(received, safe, report, active=active, intervened=intervened, escaping=escaping)
+        info["cbf"] = self._record(received, safe, report, active=active, intervened=intervened, escaping=escaping,
+                                   disturbance=disturbance)
         return obs, reward, terminated, truncated, info
+
+    def _disturbance(self) -> np.ndarray | None:
+        """The tracking observer's ŵ for this step (``None`` without an observer or before a first step)."""
+        if self.observer is None:
+            return None
+        position, quat = self.env.unwrapped.scene.ee_pose()
+        return self.observer.estimate(position, quat)
 
     def _read(self, info: dict[str, Any]) -> dict[str, Any]:
         """Keep the valid obstacles (first ``count`` rows) and the protected slots of ``info["ellipsoids"]``."""
@@ -213,10 +237,12 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._links = tuple(dict.fromkeys(link for link in self._slot_links if link is not None))
         return ellipsoids
 
-    def _protected_bodies(self, *, every_slot: bool = False) -> tuple[list[ProtectedEllipsoid], np.ndarray | None]:
+    def _protected_bodies(self, *, every_slot: bool = False, disturbance: np.ndarray | None = None
+                          ) -> tuple[list[ProtectedEllipsoid], np.ndarray | None]:
         """The active protected slots near an obstacle (all active ones with ``every_slot``), with their
         levers, twist maps and drift, and the (bodies, obstacles) mask of the pairs that get rows
-        (``None``: every pair).
+        (``None``: every pair). ``disturbance`` (the tracking observer's ŵ) is the drift of the slots
+        that ride on the end effector.
 
         A pair farther apart than ``near_distance`` (a lower bound: centre distance minus both
         largest semi-axes) gets no row this step, and a slot with no near pair no rows at all: no
@@ -252,7 +278,8 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             ellipsoid = Ellipsoid.trusted(centers[row], rotations[row], semi_axes[row])
             link = slot_links[row]
             if link is None:
-                bodies.append(ProtectedEllipsoid.trusted(names[row], ellipsoid, ellipsoid.center - ee_position))
+                bodies.append(ProtectedEllipsoid.trusted(names[row], ellipsoid, ellipsoid.center - ee_position, None,
+                                                         disturbance))
                 continue
             index = links.index(link)
             drift = kinematics.drift[index] if self.drift else None
@@ -261,7 +288,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return bodies, pairs
 
     def _record(self, nominal: np.ndarray, safe: np.ndarray, report: FilterReport, *, active: bool, intervened: bool,
-                escaping: bool) -> dict[str, Any]:
+                escaping: bool, disturbance: np.ndarray | None = None) -> dict[str, Any]:
         h = np.full(self._slots, np.inf)
         h[: len(report.h)] = report.h
         pairs = np.full((len(self._slot_names), self._slots), np.inf)
@@ -291,6 +318,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "intervention_count": self._intervention_count,
             "escaping": escaping,
             "escape_count": self.escape.count if self.escape is not None else 0,
+            "disturbance": np.zeros(6) if disturbance is None else disturbance.copy(),
             "enforced": self.enforce,
         }
 

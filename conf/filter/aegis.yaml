@@ -26,5 +26,6 @@ cbf:                          # CBFActionWrapper
   rotation_rate: 10.0         # model rad/s per rotation unit: 10 = OSC_POSE (0.5 rad per 0.05 s step); 1 = the paper's model
   drift: true                 # arm rows include the posture null-space drift
   escape: null                # null: the paper's (a blocked policy stays blocked) | {} : StallEscape defaults (aegis_wb)
+  observer: null              # null: the paper's (the command is the motion) | {} : TrackingObserver defaults, tracking_ratio 0.25 (aegis_wb)
   near_distance: 0.15         # m: a (protected ellipsoid, obstacle) pair farther apart than this gets no row that step
   enforce: true               # false: record h and the would-be correction, apply the nominal action

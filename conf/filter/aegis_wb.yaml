@@ -17,3 +17,4 @@ fit:
   max_obstacles: 4            # obstacle + pedestal, 2 pieces each
 cbf:
   escape: {}                  # a policy blocked for 10 steps is steered up over the obstacle (StallEscape defaults)
+  observer: {}                # the end effector's measured motion the last action does not explain is its drift
