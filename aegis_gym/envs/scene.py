@@ -52,7 +52,8 @@ class SceneInterface(Protocol):
         """Body names of every obstacle object in the scene (active or parked)."""
 
     def active_obstacle(self) -> dict:
-        """The scenario's active obstacle: ``{"name": str, "category": str, "position": (3,)}``."""
+        """The scenario's active obstacle: ``{"name": str, "category": str, "position": (3,)}``, the position
+        read now (the collision monitor calls this every step to measure the obstacle's displacement)."""
 
     def object_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """Privileged poses of every movable object: ``name -> (position (3,), quat xyzw (4,))``."""
