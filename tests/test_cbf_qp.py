@@ -10,7 +10,8 @@ import pytest
 from cbf_scenes import RNG, near_obstacle, overlapping_scene, pair_values, random_bodies, row_residuals, z_rate
 
 from aegis_gym.cbf import CBFQPSolution, EllipsoidCBF, ProtectedEllipsoid, barrier, solve_cbf_qp
-from aegis_gym.cbf.qp import one_row
+from aegis_gym.cbf import qp
+from aegis_gym.cbf.qp import one_row, solve_rows
 from aegis_gym.cbf.reference import ReferencePair, reference_qp
 from aegis_gym.geometry import Ellipsoid, axis_angle_to_matrix, contact_function, matrix_to_quat
 
@@ -96,6 +97,35 @@ def test_solve_cbf_qp_matches_cvxpy_on_random_problems(count: int) -> None:
         assert np.all(solution.x >= lower) and np.all(solution.x <= upper)
         assert np.all(solution.sigma >= 0.0) and np.all(solution.sigma <= 5.0)
     assert agreed["optimal"] >= 5
+
+
+@pytest.mark.parametrize("count", [3, 8])
+def test_one_layout_solved_again_and_again_matches_cvxpy_and_keeps_its_shared_arrays(count: int) -> None:
+    """The filter's case: one layout (weights, box, σ_max, row count) with new rows every step, on both sides of the
+    row count from which the rows are packed into an array. The per-layout arrays that every DAQP call of the layout
+    shares (the Hessian, DAQP's upper bounds) are read, never written, by DAQP."""
+    weights, lower, upper, rate = np.array([0.04, 0.04, 0.04, 4.0, 4.0, 4.0]), -np.ones(6), np.ones(6), 10.0
+    solvers = {"none": 0, "closed_form": 0, "daqp": 0}
+    for _ in range(40):
+        reference = RNG.uniform(-1.2, 1.2, 6)  # sometimes outside the box
+        rows = RNG.normal(size=(count, 6))
+        norms = np.abs(RNG.normal(size=count)) * 0.3
+        bounds = RNG.normal(size=count) * 0.5 + 0.3
+        solution = solve_cbf_qp(weights, reference, lower, upper, rows, norms, bounds, rate)
+        expected = cvxpy_qp(weights, reference, lower, upper, rows, norms, bounds, rate)
+        assert solution.found == (expected is not None), solution.status
+        if expected is None:
+            continue
+        solvers[solution.solver] += 1
+        np.testing.assert_allclose(solution.x, expected[0], atol=2e-6)
+        np.testing.assert_allclose(solution.sigma, expected[1], atol=2e-5)
+        assert np.all(rows @ solution.x + norms * solution.sigma >= bounds - 1e-8)
+        assert np.all(solution.x >= lower) and np.all(solution.x <= upper)
+        assert np.all(solution.sigma >= 0.0) and np.all(solution.sigma <= rate)
+    assert solvers["daqp"] >= 10, solvers
+    np.testing.assert_array_equal(qp._hessian(tuple(weights.tolist()), count), np.diag([*weights, *[1.0] * count]))
+    np.testing.assert_array_equal(qp._box(tuple(lower.tolist()), tuple(upper.tolist()), rate, count).daqp_upper,
+                                  [*upper, *[rate] * count, *[np.inf] * count])
 
 
 @pytest.mark.parametrize(
@@ -202,6 +232,71 @@ def test_translational_keep_reduces_a_rotation_that_makes_the_rows_infeasible() 
         action, [link], [obstacle])
     assert zero_report.feasible and zero_report.rotation_scale == 0.0 and not zero_report.intervened
     np.testing.assert_array_equal(zero, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
+
+
+def test_translational_keep_skips_the_solver_only_where_it_could_only_report_infeasible(monkeypatch) -> None:
+    """A row that fails everywhere in the box with the kept rotation sends the filter straight to the rotation
+    reduction. Each time, the QP is indeed infeasible to :func:`solve_rows`, and the filter's answers are those it
+    gives when it asks the solver first."""
+    check = EllipsoidCBF._breaks_a_row
+    skipped = []
+
+    def recorded(cbf, qp_rows, norms, constants):
+        breaks = check(cbf, qp_rows, norms, constants)
+        if breaks:
+            weights, lower, upper = cbf._box
+            result = solve_rows(weights, [0.0] * len(weights), lower, upper, qp_rows, norms,
+                                [-beta for beta in constants], cbf.max_virtual_rate)
+            skipped.append(result[2])
+        return breaks
+
+    scenes = []
+    for case in range(40):
+        bodies_count, obstacle_count = int(RNG.integers(1, 5)), int(RNG.integers(1, 4))
+        if case % 2:
+            bodies, obstacles = overlapping_scene(bodies_count, obstacle_count)
+        else:
+            bodies, _ = random_bodies(bodies_count)
+            obstacles = [near_obstacle(bodies[int(RNG.integers(bodies_count))].ellipsoid)
+                         for _ in range(obstacle_count)]
+        rotation = RNG.uniform(-3.0, 3.0, 3)  # clipped to the box: a strong kept rotation
+        scenes.append((bodies, obstacles, np.concatenate([RNG.uniform(-1.0, 1.0, 3), rotation, [0.4]])))
+
+    def run() -> list:
+        outcomes = []
+        for bodies, obstacles, action in scenes:
+            cbf = EllipsoidCBF(mode="translational", margin=0.001)
+            cbf.filter_protected(np.zeros(7), bodies, obstacles)
+            safe, report = cbf.filter_protected(action, bodies, obstacles)
+            outcomes.append((safe, report.feasible, report.fallback, report.rotation_scale, report.binding,
+                             report.rows_used, report.solver, cbf.virtual_states))
+        return outcomes
+
+    monkeypatch.setattr(EllipsoidCBF, "_breaks_a_row", recorded)
+    with_shortcut = run()
+    monkeypatch.setattr(EllipsoidCBF, "_breaks_a_row", lambda *args: False)
+    without = run()
+    assert len(skipped) >= 5 and set(skipped) == {"infeasible"}, skipped
+    for (safe, *report, zs), (safe_solver, *report_solver, zs_solver) in zip(with_shortcut, without):
+        np.testing.assert_allclose(safe, safe_solver, rtol=0.0, atol=1e-12)
+        np.testing.assert_allclose(zs, zs_solver, rtol=0.0, atol=1e-12)
+        assert report[:2] == report_solver[:2] and report[3:] == report_solver[3:]
+        assert report[2] == pytest.approx(report_solver[2], abs=1e-12)
+
+
+@pytest.mark.parametrize(("excess", "breaks"), [(1e-12, False), (1e-3, True)])
+def test_a_row_breaks_only_past_what_the_solver_would_accept(excess: float, breaks: bool) -> None:
+    """x₁ ≥ 1 + excess (and x₂ ≥ 0.5) in the box |x| ≤ 1: 1e-12 past the box is within the residual DAQP's answers
+    are accepted with, 1e-3 is not. The filter's shortcut and :func:`solve_rows` agree on both."""
+    cbf = EllipsoidCBF(mode="translational")
+    qp_rows, norms, constants = [(1.0, 0.0, 0.0), (0.0, 1.0, 0.0)], [0.0, 0.0], [-(1.0 + excess), -0.5]
+    assert cbf._breaks_a_row(qp_rows, norms, constants) == breaks
+    weights, lower, upper = cbf._box
+    x, _, status, _, solver, _ = solve_rows(weights, [0.0, 0.0, 0.0], lower, upper, qp_rows, norms,
+                                            [-beta for beta in constants], cbf.max_virtual_rate)
+    assert solver == "daqp" and status == ("infeasible" if breaks else "optimal")
+    if not breaks:
+        assert x == [1.0, 0.5, 0.0]
 
 
 def test_when_even_no_rotation_is_infeasible_the_fallback_minimises_the_violation() -> None:

@@ -63,13 +63,14 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from itertools import chain
 from operator import is_, mul
 from typing import NamedTuple
 
 import numpy as np
 
 from aegis_gym.cbf.barrier import barrier_terms, shape_entries
-from aegis_gym.cbf.qp import least_violation, solve_rows
+from aegis_gym.cbf.qp import RESIDUAL_TOLERANCE, least_violation, solve_rows
 from aegis_gym.geometry import Ellipsoid
 from aegis_gym.checks import finite_array, positive_float, value_text
 from aegis_gym.geometry.rotations import quat_to_matrix, quat_to_matrix_entries
@@ -613,33 +614,35 @@ class EllipsoidCBF:
             fast = self._project(nominal, rows[0])  # the common case in plain floats
             if fast is not None:
                 return fast
+        _, _, coefficients, constants, _, _, norms = zip(*rows)  # _Row fields
         if self._full:
             reference, rotation, scale = nominal[:6], _NO_ROTATION, 1.0
-            constants = [row.constant for row in rows]
-            qp_rows = [row.coefficient for row in rows]
+            qp_rows = coefficients
         else:
             reference = nominal[:3]
-            rotation = [min(max(value, -bound), bound) for value in nominal[3:6]] if keep else _NO_ROTATION
+            rotation = ([-bound if value < -bound else (bound if value > bound else value) for value in nominal[3:6]]
+                        if keep else _NO_ROTATION)
             r0, r1, r2 = rotation
             scale = 1.0 if keep else 0.0
-            constants = [row.constant + row.coefficient[3] * r0 + row.coefficient[4] * r1 + row.coefficient[5] * r2
-                         for row in rows]
-            qp_rows = [row.coefficient[:3] for row in rows]
+            constants = [beta + c[3] * r0 + c[4] * r1 + c[5] * r2 for beta, c in zip(constants, coefficients)]
+            qp_rows = [c[:3] for c in coefficients]
         clipped = not max(map(abs, nominal[:6] if self._full or keep else reference)) <= bound
-        if not math.isfinite(sum(constants) + sum([sum(row.coefficient) + row.tangent_norm for row in rows])):
+        if not math.isfinite(sum(constants) + sum(chain.from_iterable(coefficients)) + sum(norms)):
             return self._stop(nominal, count, _Outcome(True, False, 0, "numerical", 0.0, clipped, "none"))
         weights, lower, upper = self._box
-        norms = [row.tangent_norm for row in rows]
         bounds = [-beta for beta in constants]
         rate = self.max_virtual_rate
-        x, sigmas, status, used, solver, active = solve_rows(weights, reference, lower, upper, qp_rows, norms, bounds,
-                                                             rate)
-        if status == "optimal":
-            return (self._action(x, rotation, scale, nominal), sigmas, active,
-                    _Outcome(solver != "none", True, used, "none", scale, clipped, solver))
         reduce = keep and any(rotation)
+        if reduce and self._breaks_a_row(qp_rows, norms, constants):
+            status = "infeasible"
+        else:
+            x, sigmas, status, used, solver, active = solve_rows(weights, reference, lower, upper, qp_rows, norms,
+                                                                 bounds, rate)
+            if status == "optimal":
+                return (self._action(x, rotation, scale, nominal), sigmas, active,
+                        _Outcome(solver != "none", True, used, "none", scale, clipped, solver))
         if reduce:  # the rotation becomes s·r, s ∈ [0, 1], priced like the rotation it removes
-            turns = [row.coefficient[3] * r0 + row.coefficient[4] * r1 + row.coefficient[5] * r2 for row in rows]
+            turns = [c[3] * r0 + c[4] * r1 + c[5] * r2 for c in coefficients]
             weights = [*weights, self._rotation_weight * (r0 * r0 + r1 * r1 + r2 * r2)]
             reference, lower, upper = [*reference, 1.0], [*lower, 0.0], [*upper, 1.0]
             qp_rows = [(*row, turn) for row, turn in zip(qp_rows, turns)]
@@ -666,6 +669,18 @@ class EllipsoidCBF:
         scale = x[motion] if reduce else scale
         return (self._action(x, rotation, scale, nominal), sigmas, active,
                 _Outcome(True, False, used, reason, scale, clipped, solver))
+
+    def _breaks_a_row(self, qp_rows: Sequence[Sequence[float]], norms: Sequence[float], constants: list[float]) -> bool:
+        """Translational keep: some row fails everywhere in the box (the kept rotation's usual way of making the QP
+        infeasible), by more than the QP's residual tolerance and an answer's rounding past the box could hide, so
+        :func:`~aegis_gym.cbf.qp.solve_rows` could only report it infeasible."""
+        bound, rate = self.action_bound, self.max_virtual_rate
+        reach = 2.0 * RESIDUAL_TOLERANCE * (1.0 + max(bound, rate))  # how far past the box an accepted answer lies
+        motion_reach, sigma_reach = bound + reach, rate + reach
+        tolerance = RESIDUAL_TOLERANCE * (1.0 + max(map(abs, constants)))
+        return any(beta < 0.0
+                   and beta + tolerance + motion_reach * (abs(c0) + abs(c1) + abs(c2)) + sigma_reach * norm < 0.0
+                   for (c0, c1, c2), norm, beta in zip(qp_rows, norms, constants))
 
     @staticmethod
     def _stop(nominal: list[float], count: int, outcome: _Outcome) -> tuple[list[float], list[float], list, _Outcome]:

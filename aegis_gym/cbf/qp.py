@@ -29,10 +29,13 @@ Infeasible or failed problems are reported (``found = False``), never raised; ma
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
+from itertools import chain
 from operator import ge, mul, sub
+from typing import NamedTuple
 
 import daqp
 import numpy as np
@@ -46,6 +49,9 @@ RESIDUAL_TOLERANCE = 1e-8
 
 DAQP_SETTINGS = {"primal_tol": 1e-10}
 """DAQP's default primal tolerance (1e-6) is looser than the residual check above."""
+
+_PACKED_ROWS = 4
+"""From this many rows on, :func:`solve_rows` packs them into an array before testing them (below, floats cost less)."""
 
 
 @dataclass(slots=True)
@@ -140,26 +146,37 @@ def solve_rows(
 ) -> tuple[list[float], list[float], str, int, str, list[bool]]:
     """:func:`solve_cbf_qp` on unchecked plain lists (the filter's hot path).
 
+    From :data:`_PACKED_ROWS` rows on, the rows and the box projection of the reference are packed
+    into one array (``struct`` costs a fraction of numpy's list conversion): testing every row is
+    one product, and DAQP's row matrix is copied from it. Fewer rows stay in plain floats.
+
     Returns:
         ``(x, σ, status, rows_used, solver, active rows)``.
     """
     count = len(rows)
     start = [lo if r < lo else (hi if r > hi else r) for r, lo, hi in zip(reference, lower, upper)]
-    holds = [sum(map(mul, row, start)) >= bound for row, bound in zip(rows, bounds)]
-    if all(holds):
+    if count == 1:
+        if sum(map(mul, rows[0], start)) >= bounds[0]:
+            return start, [0.0], "optimal", 0, "none", [False]
+        return _closed_form(0, weights, reference, lower, upper, rows, tangent_norms, bounds, max_virtual_rate, start)
+    if count < _PACKED_ROWS:
+        coefficients = rows
+        holds = [sum(map(mul, row, start)) >= bound for row, bound in zip(rows, bounds)]
+    else:
+        packed = np.empty((count + 1, len(start)))  # C, then the start: one conversion
+        _packer(packed.size).pack_into(packed, 0, *chain.from_iterable(rows), *start)
+        coefficients = packed[:count]
+        holds = list(map(ge, coefficients.dot(packed[count]).tolist(), bounds))
+    failing = holds.count(False)
+    if not failing:
         return start, [0.0] * count, "optimal", 0, "none", [False] * count
-    failing = [i for i, held in enumerate(holds) if not held]
-    if len(failing) == 1:  # the others may all hold in the whole box: then they cannot bind
-        i = failing[0]
+    if failing == 1:  # the others may all hold in the whole box: then they cannot bind
+        i = holds.index(False)
         if all(_box_minimum(rows[j], lower, upper) >= bounds[j] for j in range(count) if j != i):
-            sigma, active = [0.0] * count, [False] * count
-            y, lam = one_row([*rows[i], tangent_norms[i]], [*weights, 1.0], [*reference, 0.0], [*lower, 0.0],
-                             [*upper, max_virtual_rate], bounds[i])
-            if y is None:
-                return start, sigma, "infeasible", 1, "closed_form", active
-            sigma[i], active[i] = y.pop(), lam > 0.0
-            return y, sigma, "optimal", 1, "closed_form", active
-    x, sigma, status, active = _daqp(weights, reference, lower, upper, rows, tangent_norms, bounds, max_virtual_rate)
+            return _closed_form(i, weights, reference, lower, upper, rows, tangent_norms, bounds, max_virtual_rate,
+                                start)
+    x, sigma, status, active = _daqp(weights, reference, lower, upper, coefficients, tangent_norms, bounds,
+                                     max_virtual_rate)
     return x, sigma, status, count, "daqp", active
 
 
@@ -251,29 +268,53 @@ def one_row(
     return y, lam
 
 
+def _closed_form(
+    index: int,
+    weights: list[float],
+    reference: list[float],
+    lower: list[float],
+    upper: list[float],
+    rows: Sequence[Sequence[float]],
+    tangent_norms: list[float],
+    bounds: list[float],
+    max_virtual_rate: float,
+    start: list[float],
+) -> tuple[list[float], list[float], str, int, str, list[bool]]:
+    """Row ``index`` alone, exactly (:func:`one_row` on [x, σᵢ]); every other σ stays 0."""
+    count = len(rows)
+    sigma, active = [0.0] * count, [False] * count
+    y, lam = one_row([*rows[index], tangent_norms[index]], [*weights, 1.0], [*reference, 0.0], [*lower, 0.0],
+                     [*upper, max_virtual_rate], bounds[index])
+    if y is None:
+        return start, sigma, "infeasible", 1, "closed_form", active
+    sigma[index], active[index] = y.pop(), lam > 0.0
+    return y, sigma, "optimal", 1, "closed_form", active
+
+
 def _daqp(
     weights: list[float],
     reference: list[float],
     lower: list[float],
     upper: list[float],
-    rows: list[Sequence[float]],
+    coefficients: np.ndarray | Sequence[Sequence[float]],
     tangent_norms: list[float],
     bounds: list[float],
     max_virtual_rate: float,
 ) -> tuple[list[float], list[float], str, list[bool]]:
-    """Several rows through DAQP on y = [x, σ]; the answer is checked against every row and bound."""
-    size, count = len(weights), len(rows)
+    """Several rows (C = ``coefficients``, an array or the rows) through DAQP on y = [x, σ]; the answer is checked
+    against every row and bound."""
+    size, count = len(weights), len(coefficients)
     total = size + count
+    box = _box(tuple(lower), tuple(upper), max_virtual_rate, count)
+    vectors = np.empty(2 * (total + count))  # [linear term | lower bounds: y's, then the rows' | t], one conversion
+    box.packer.pack_into(vectors, 0, *[-w * r for w, r in zip(weights, reference)], *box.between, *bounds,
+                         *tangent_norms)
     matrix = np.zeros((count, total))
-    matrix[:, :size] = rows
-    matrix.ravel()[size::total + 1] = tangent_norms  # the σ block is diagonal
-    upper_all = [*upper, *[max_virtual_rate] * count]
-    lower_all = [*lower, *[0.0] * count]
-    linear = np.array([*[-w * r for w, r in zip(weights, reference)], *[0.0] * count])
+    matrix[:, :size] = coefficients
+    matrix.ravel()[size::total + 1] = vectors[-count:]  # the σ block is diagonal
     try:
-        y, _, flag, info = daqp.solve(_hessian(tuple(weights), count).copy(), linear, matrix,
-                                      np.array([*upper_all, *[math.inf] * count]), np.array([*lower_all, *bounds]),
-                                      **DAQP_SETTINGS)
+        y, _, flag, info = daqp.solve(_hessian(tuple(weights), count), vectors[:total], matrix, box.daqp_upper,
+                                      vectors[total:-count], **DAQP_SETTINGS)
     except Exception:  # noqa: BLE001 - a solver crash inside an episode is a failed solve, not an error
         return _no_answer(size, count, "failed")
     if flag == -1:
@@ -281,24 +322,49 @@ def _daqp(
     values = y.tolist()
     if flag < 1 or not math.isfinite(sum(values)):
         return _no_answer(size, count, "failed")
-    tolerance = RESIDUAL_TOLERANCE * (1.0 + max(map(abs, bounds)))
-    snapped = [lo if v < lo else (hi if v > hi else v) for v, lo, hi in zip(values, lower_all, upper_all)]
-    if (max(map(abs, map(sub, snapped, values))) > RESIDUAL_TOLERANCE * (1.0 + max(map(abs, values)))
-            or not all(map(ge, (matrix @ y).tolist(), [bound - tolerance for bound in bounds]))):
+    snapped = [lo if v < lo else (hi if v > hi else v) for v, lo, hi in zip(values, box.lower, box.upper)]
+    if snapped != values and (max(map(abs, map(sub, snapped, values)))
+                              > RESIDUAL_TOLERANCE * (1.0 + max(map(abs, values)))):
         return _no_answer(size, count, "failed")
-    return snapped[:size], snapped[size:], "optimal", [lam != 0.0 for lam in info["lam"][total:].tolist()]
+    tolerance = RESIDUAL_TOLERANCE * (1.0 + max(map(abs, bounds)))
+    if not all(map(ge, matrix.dot(y).tolist(), [bound - tolerance for bound in bounds])):
+        return _no_answer(size, count, "failed")
+    return snapped[:size], snapped[size:], "optimal", list(map(bool, info["lam"][total:].tolist()))
 
 
 def _no_answer(size: int, count: int, status: str) -> tuple[list[float], list[float], str, list[bool]]:
     return [0.0] * size, [0.0] * count, status, [False] * count
 
 
+class _Box(NamedTuple):
+    """The bounds of y = [x, σ] for one layout, in the forms the DAQP stage reads."""
+
+    lower: list[float]  # [lower, 0 ×m]
+    upper: list[float]  # [upper, σ_max ×m]
+    daqp_upper: np.ndarray  # [upper, σ_max ×m, +inf ×m]: the rows have no upper bound
+    between: list[float]  # [0 ×m, lower, 0 ×m]: in the per-call vector of :func:`_daqp`, between −w·r and b
+    packer: struct.Struct  # fills that vector
+
+
+@lru_cache(maxsize=64)
+def _box(lower: tuple[float, ...], upper: tuple[float, ...], max_virtual_rate: float, count: int) -> _Box:
+    """The filter's layouts repeat every step; ``daqp_upper`` is shared, never written (DAQP only reads its input)."""
+    zeros = [0.0] * count
+    return _Box([*lower, *zeros], [*upper, *[max_virtual_rate] * count],
+                np.array([*upper, *[max_virtual_rate] * count, *[math.inf] * count]), [*zeros, *lower, *zeros],
+                _packer(2 * (len(lower) + 2 * count)))
+
+
+@lru_cache(maxsize=64)
+def _packer(count: int) -> struct.Struct:
+    """Packs ``count`` floats into an array: a fraction of what converting a list with numpy costs."""
+    return struct.Struct(f"{count}d")
+
+
 @lru_cache(maxsize=64)
 def _hessian(weights: tuple[float, ...], count: int) -> np.ndarray:
-    """diag(weights, 1 ×count), read-only: the filter's layouts repeat every step (DAQP gets a copy)."""
-    hessian = np.diag(np.concatenate([weights, np.ones(count)]))
-    hessian.setflags(write=False)
-    return hessian
+    """diag(weights, 1 ×count), shared like :func:`_box`'s ``daqp_upper`` (DAQP takes only writable arrays)."""
+    return np.diag(np.concatenate([weights, np.ones(count)]))
 
 
 def _box_minimum(row: Sequence[float], lower: Sequence[float], upper: Sequence[float]) -> float:
