@@ -164,18 +164,21 @@ def filter_and_reference(cbf: EllipsoidCBF, bodies, obstacles, action, ee_rotati
     return safe, report, expected, values, zs
 
 
+def random_scene(*, overlapping: bool) -> tuple[list, list]:
+    """1..4 protected bodies and 1..3 obstacles: overlapping ones, or each near a random body."""
+    bodies_count, obstacle_count = int(RNG.integers(1, 5)), int(RNG.integers(1, 4))
+    if overlapping:
+        return overlapping_scene(bodies_count, obstacle_count)
+    bodies, _ = random_bodies(bodies_count)
+    return bodies, [near_obstacle(bodies[int(RNG.integers(bodies_count))].ellipsoid) for _ in range(obstacle_count)]
+
+
 @pytest.mark.parametrize(("mode", "rotation"), MODES)
 def test_filter_matches_the_reference_on_random_row_sets(mode: str, rotation: str) -> None:
     """1..12 rows of gripper, carried-object and link type; feasible and infeasible; answers, residuals, the box."""
     seen = {"none": 0, "closed_form": 0, "daqp": 0, "fallback": 0, "reduced": 0}
     for case in range(60):
-        bodies_count, obstacle_count = int(RNG.integers(1, 5)), int(RNG.integers(1, 4))
-        if case % 2:
-            bodies, obstacles = overlapping_scene(bodies_count, obstacle_count)
-        else:
-            bodies, _ = random_bodies(bodies_count)
-            obstacles = [near_obstacle(bodies[int(RNG.integers(bodies_count))].ellipsoid)
-                         for _ in range(obstacle_count)]
+        bodies, obstacles = random_scene(overlapping=bool(case % 2))
         # the paper's rotation model on every fourth case: a weak rotation leaves more rows infeasible (the fallback)
         cbf = EllipsoidCBF(mode=mode, rotation=rotation, margin=0.001, rotation_rate=1.0 if case % 4 == 1 else 10.0)
         action = np.concatenate([RNG.uniform(-1.2, 1.2, 6), [0.4]])
@@ -252,13 +255,7 @@ def test_translational_keep_skips_the_solver_only_where_it_could_only_report_inf
 
     scenes = []
     for case in range(40):
-        bodies_count, obstacle_count = int(RNG.integers(1, 5)), int(RNG.integers(1, 4))
-        if case % 2:
-            bodies, obstacles = overlapping_scene(bodies_count, obstacle_count)
-        else:
-            bodies, _ = random_bodies(bodies_count)
-            obstacles = [near_obstacle(bodies[int(RNG.integers(bodies_count))].ellipsoid)
-                         for _ in range(obstacle_count)]
+        bodies, obstacles = random_scene(overlapping=bool(case % 2))
         rotation = RNG.uniform(-3.0, 3.0, 3)  # clipped to the box: a strong kept rotation
         scenes.append((bodies, obstacles, np.concatenate([RNG.uniform(-1.0, 1.0, 3), rotation, [0.4]])))
 
