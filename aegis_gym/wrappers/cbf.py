@@ -166,7 +166,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self.escape.reset()
         if self.observer is not None:
             self.observer.reset()
-        protected, _ = self._protected_bodies(every_slot=True)
+        protected, _ = self._protected_bodies(position, every_slot=True)
         pairs = np.array([[barrier(body.ellipsoid, obstacle, _initial_z(body.ellipsoid, obstacle)).h
                            for obstacle in self._obstacles] for body in protected]).reshape(len(protected),
                                                                                               len(self._obstacles))
@@ -184,9 +184,10 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         active = bool(self._obstacles)
         escaping = self.escape is not None and self.escape.active
         reference = self.escape.reference(nominal) if escaping else nominal
-        disturbance = self._disturbance()
+        pose = self.env.unwrapped.scene.ee_pose() if active or self.observer is not None else None
+        disturbance = None if self.observer is None else self.observer.estimate(*pose)
         if active:
-            bodies, pairs = self._protected_bodies(disturbance=disturbance)
+            bodies, pairs = self._protected_bodies(pose[0], disturbance=disturbance)
             safe, report = self.filter.filter_protected(reference, bodies, self._obstacles, pairs)
         else:
             self._far_gaps = None
@@ -203,13 +204,6 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         info["cbf"] = self._record(received, safe, report, active=active, intervened=intervened, escaping=escaping,
                                    disturbance=disturbance)
         return obs, reward, terminated, truncated, info
-
-    def _disturbance(self) -> np.ndarray | None:
-        """The tracking observer's ŵ for this step (``None`` without an observer or before a first step)."""
-        if self.observer is None:
-            return None
-        position, quat = self.env.unwrapped.scene.ee_pose()
-        return self.observer.estimate(position, quat)
 
     def _read(self, info: dict[str, Any]) -> dict[str, Any]:
         """Keep the valid obstacles (first ``count`` rows) and the protected slots of ``info["ellipsoids"]``."""
@@ -237,12 +231,12 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._links = tuple(dict.fromkeys(link for link in self._slot_links if link is not None))
         return ellipsoids
 
-    def _protected_bodies(self, *, every_slot: bool = False, disturbance: np.ndarray | None = None
-                          ) -> tuple[list[ProtectedEllipsoid], np.ndarray | None]:
+    def _protected_bodies(self, ee_position: np.ndarray, *, every_slot: bool = False,
+                          disturbance: np.ndarray | None = None) -> tuple[list[ProtectedEllipsoid], np.ndarray | None]:
         """The active protected slots near an obstacle (all active ones with ``every_slot``), with their
         levers, twist maps and drift, and the (bodies, obstacles) mask of the pairs that get rows
-        (``None``: every pair). ``disturbance`` (the tracking observer's ŵ) is the drift of the slots
-        that ride on the end effector.
+        (``None``: every pair). ``ee_position`` is the end-effector site now; ``disturbance`` (the
+        tracking observer's ŵ) is the drift of the slots that ride on the end effector.
 
         A pair farther apart than ``near_distance`` (a lower bound: centre distance minus both
         largest semi-axes) gets no row this step, and a slot with no near pair no rows at all: no
@@ -271,7 +265,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         near_links = {slot_links[row] for row in rows}
         links = tuple(link for link in self._links if link in near_links)
         kinematics = scene.link_kinematics(links) if links else None
-        ee_position = np.asarray(scene.ee_pose()[0], dtype=np.float64)
+        ee_position = np.asarray(ee_position, dtype=np.float64)
         names, rotations, semi_axes = (slots[f"protected_{key}"] for key in ("names", "rotation", "semi_axes"))
         bodies = []
         for row in rows:
