@@ -20,6 +20,7 @@ from cbf_scenes import (
 
 from aegis_gym.cbf import BarrierTerms, EllipsoidCBF, ProtectedEllipsoid, barrier, barrier_terms
 from aegis_gym.cbf.barrier import shape_entries
+from aegis_gym.cbf.qp import SOLVERS
 from aegis_gym.geometry import Ellipsoid, contact_function, matrix_to_quat, quat_to_matrix
 
 GRIPPER_DOWN = np.diag([1.0, -1.0, -1.0])
@@ -213,7 +214,7 @@ def test_report_pairs_h_per_obstacle_and_bookkeeping() -> None:
     assert 0.0 < report.qp_us <= report.solve_us
     assert report.fallback == "none" and report.feasible and report.rotation_scale == 1.0
     assert all(name in report.protected and index in (0, 1) for name, index in report.binding)
-    assert report.rows_used <= 6 and report.solver in ("none", "closed_form", "daqp")
+    assert report.rows_used <= 6 and report.solver in SOLVERS
     assert report.intervened == bool(report.binding) and report.intervened == (report.solver != "none")
 
 

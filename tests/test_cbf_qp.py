@@ -52,7 +52,7 @@ def test_solve_cbf_qp_known_answers() -> None:
     solution = solve_cbf_qp([1.0, 1.0], [0.0, 0.0], [-1.0, -1.0], [1.0, 1.0], [[1.0, 0.0], [0.0, 1.0]], [0.0, 0.0],
                             [1.0, 1.0], 10.0)
     np.testing.assert_allclose(solution.x, [1.0, 1.0], atol=1e-9)
-    assert solution.found and solution.solver == "daqp" and solution.rows_used == 2
+    assert solution.found and solution.solver == "active_set" and solution.rows_used == 2
 
 
 def test_one_row_walks_past_the_bounds_it_meets() -> None:
@@ -100,12 +100,10 @@ def test_solve_cbf_qp_matches_cvxpy_on_random_problems(count: int) -> None:
 
 
 @pytest.mark.parametrize("count", [3, 8])
-def test_one_layout_solved_again_and_again_matches_cvxpy_and_keeps_its_shared_arrays(count: int) -> None:
-    """The filter's case: one layout (weights, box, σ_max, row count) with new rows every step, on both sides of the
-    row count from which the rows are packed into an array. The per-layout arrays that every DAQP call of the layout
-    shares (the Hessian, DAQP's upper bounds) are read, never written, by DAQP."""
+def test_one_layout_solved_again_and_again_matches_cvxpy(count: int) -> None:
+    """The filter's case: one layout (weights, box, σ_max, row count) with new rows every step."""
     weights, lower, upper, rate = np.array([0.04, 0.04, 0.04, 4.0, 4.0, 4.0]), -np.ones(6), np.ones(6), 10.0
-    solvers = {"none": 0, "closed_form": 0, "daqp": 0}
+    solvers = dict.fromkeys(qp.SOLVERS, 0)
     for _ in range(40):
         reference = RNG.uniform(-1.2, 1.2, 6)  # sometimes outside the box
         rows = RNG.normal(size=(count, 6))
@@ -122,10 +120,79 @@ def test_one_layout_solved_again_and_again_matches_cvxpy_and_keeps_its_shared_ar
         assert np.all(rows @ solution.x + norms * solution.sigma >= bounds - 1e-8)
         assert np.all(solution.x >= lower) and np.all(solution.x <= upper)
         assert np.all(solution.sigma >= 0.0) and np.all(solution.sigma <= rate)
-    assert solvers["daqp"] >= 10, solvers
-    np.testing.assert_array_equal(qp._hessian(tuple(weights.tolist()), count), np.diag([*weights, *[1.0] * count]))
-    np.testing.assert_array_equal(qp._box(tuple(lower.tolist()), tuple(upper.tolist()), rate, count).daqp_upper,
-                                  [*upper, *[rate] * count, *[np.inf] * count])
+    assert solvers["active_set"] >= 10 and not solvers["daqp"], solvers
+
+
+def packed_problem(weights, reference, lower, upper, rows, norms, bounds) -> np.ndarray:
+    return np.concatenate([weights, reference, lower, upper, np.ravel(rows), norms, bounds]).astype(np.float64)
+
+
+def compiled_and_daqp(weights, reference, lower, upper, rows, norms, bounds, rate):
+    """The compiled solve (its status, y, active rows, solver) and DAQP's answer on the same packed problem."""
+    size, count = len(weights), len(bounds)
+    problem = packed_problem(weights, reference, lower, upper, rows, norms, bounds)
+    out = np.empty(size + 2 * count + 2)
+    status = qp._solve_layout(problem, size, count, rate, out)
+    return (qp._STATUSES[status] if status != qp._UNDECIDED else "undecided", out[:size + count],
+            out[size + count:-2].astype(bool), qp.SOLVERS[int(out[-2])]), qp._daqp(problem, size, count, rate)
+
+
+def random_problem(kind: str, count: int, rate: float):
+    """A random row set of one kind: ``random``; ``degenerate`` (a row repeated, another scaled, the negation of a
+    third, a zero row with b ≤ 0); ``tangentless`` (t = 0 on every row); ``open_box`` (±inf bounds);
+    ``saturated`` (σ meets σ_max)."""
+    size = int(RNG.integers(3, 8))
+    weights = RNG.uniform(0.04, 4.0, size)
+    reference = RNG.normal(size=size) * 1.2
+    lower, upper = -RNG.uniform(0.3, 1.5, size), RNG.uniform(0.3, 1.5, size)
+    rows = RNG.normal(size=(count, size)) * (RNG.random((count, size)) < 0.85)
+    norms = np.abs(RNG.normal(size=count)) * 0.3
+    bounds = RNG.normal(size=count) * 1.5
+    if kind == "degenerate" and count >= 4:
+        rows[1], bounds[1] = rows[0], bounds[0]
+        rows[2], bounds[2] = 2.5 * rows[0], 2.5 * bounds[0] - 0.1
+        rows[3], bounds[3] = -rows[0], -bounds[0] - 0.5
+        norms[:3] = 0.0
+        if count >= 5:
+            rows[4], norms[4], bounds[4] = 0.0, 0.0, -abs(bounds[4])
+    elif kind == "tangentless":
+        norms[:] = 0.0
+    elif kind == "open_box":
+        lower[RNG.random(size) < 0.3], upper[RNG.random(size) < 0.3] = -np.inf, np.inf
+    elif kind == "saturated":  # moving x costs much more than σ: the rows take σ up to σ_max, then x
+        weights *= 100.0
+        norms = RNG.uniform(0.5, 1.0, count)
+        bounds = rows @ np.clip(reference, lower, upper) + norms * rate * RNG.uniform(0.8, 1.3, count)
+    return weights, reference, lower, upper, rows, norms, bounds
+
+
+@pytest.mark.parametrize("kind", ["random", "degenerate", "tangentless", "open_box", "saturated"])
+def test_the_active_set_agrees_with_daqp(kind: str) -> None:
+    """On random feasible and infeasible row sets (2..12 rows), the compiled solve and DAQP (the solver it replaced,
+    now its second opinion) agree on feasibility and on the answer to 1e-9, and, where every row's multiplier is
+    unique (no degenerate rows), on which rows bind. The active set leaves (almost) none to DAQP."""
+    rate, seen = 5.0, {"optimal": 0, "infeasible": 0, "undecided": 0, "sigma_at_bound": 0}
+    for _ in range(150):
+        problem = random_problem(kind, int(RNG.integers(2, 13)), rate)
+        (status, y, active, solver), (x, sigma, daqp_status, daqp_active) = compiled_and_daqp(*problem, rate)
+        seen[status] += 1
+        if status == "undecided":
+            continue
+        assert status == daqp_status, (status, daqp_status)
+        if status != "optimal":
+            continue
+        np.testing.assert_allclose(y, [*x, *sigma], rtol=0.0, atol=1e-9)
+        if kind != "degenerate" and solver == "active_set":
+            assert active.tolist() == daqp_active
+        size = len(x)
+        seen["sigma_at_bound"] += bool(np.any(y[size:] == rate))
+        weights, reference, lower, upper, rows, norms, bounds = problem
+        assert np.all(rows @ y[:size] + norms * y[size:] >= bounds - 1e-8)  # residuals
+        assert np.all(y[:size] >= lower) and np.all(y[:size] <= upper) and np.all(y[size:] >= 0.0)
+        assert np.all(y[size:] <= rate)
+    assert seen["optimal"] >= 20 and seen["infeasible"] >= 10 and seen["undecided"] <= 2, seen
+    if kind == "saturated":
+        assert seen["sigma_at_bound"] >= 10, seen
 
 
 @pytest.mark.parametrize(
@@ -176,7 +243,7 @@ def random_scene(*, overlapping: bool) -> tuple[list, list]:
 @pytest.mark.parametrize(("mode", "rotation"), MODES)
 def test_filter_matches_the_reference_on_random_row_sets(mode: str, rotation: str) -> None:
     """1..12 rows of gripper, carried-object and link type; feasible and infeasible; answers, residuals, the box."""
-    seen = {"none": 0, "closed_form": 0, "daqp": 0, "fallback": 0, "reduced": 0}
+    seen = dict.fromkeys((*qp.SOLVERS, "fallback", "reduced"), 0)
     for case in range(60):
         bodies, obstacles = random_scene(overlapping=bool(case % 2))
         # the paper's rotation model on every fourth case: a weak rotation leaves more rows infeasible (the fallback)
@@ -202,7 +269,7 @@ def test_filter_matches_the_reference_on_random_row_sets(mode: str, rotation: st
             if np.linalg.norm(tangent) > 1e-9:
                 sigma = z_rate(z, z_after, cbf.dt) @ tangent / np.linalg.norm(tangent) - cbf.k * np.linalg.norm(tangent)
                 assert -1e-6 <= sigma <= cbf.max_virtual_rate + 1e-6
-    assert seen["closed_form"] and seen["daqp"] and seen["fallback"], seen
+    assert seen["closed_form"] and seen["active_set"] and seen["fallback"] and not seen["daqp"], seen
     if rotation == "keep" and mode == "translational":
         assert seen["reduced"], seen
 
@@ -237,62 +304,53 @@ def test_translational_keep_reduces_a_rotation_that_makes_the_rows_infeasible() 
     np.testing.assert_array_equal(zero, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
 
 
-def test_translational_keep_skips_the_solver_only_where_it_could_only_report_infeasible(monkeypatch) -> None:
-    """A row that fails everywhere in the box with the kept rotation sends the filter straight to the rotation
-    reduction. Each time, the QP is indeed infeasible to :func:`solve_rows`, and the filter's answers are those it
-    gives when it asks the solver first."""
-    check = EllipsoidCBF._breaks_a_row
-    skipped = []
+def test_a_row_that_fails_everywhere_is_called_infeasible_only_where_the_solvers_could_only_agree(monkeypatch) -> None:
+    """A row that fails everywhere in the (widened) box makes the compiled solve report infeasible without solving:
+    the kept rotation's usual way of making translational keep's first QP infeasible. On every such stage problem of
+    the filter, the active set itself and DAQP report infeasible too."""
+    from aegis_gym.cbf import filter as filter_module
 
-    def recorded(cbf, qp_rows, norms, constants):
-        breaks = check(cbf, qp_rows, norms, constants)
-        if breaks:
-            weights, lower, upper = cbf._box
-            result = solve_rows(weights, [0.0] * len(weights), lower, upper, qp_rows, norms,
-                                [-beta for beta in constants], cbf.max_virtual_rate)
-            skipped.append(result[2])
-        return breaks
+    problems = []
 
-    scenes = []
+    def recorded(packed, count, free, scaled, *args):
+        answer = qp.solve_motion_rows(packed, count, free, scaled, *args)
+        problems.append((answer[-1], free + scaled, count, args[-1]))
+        return answer
+
+    monkeypatch.setattr(filter_module, "solve_motion_rows", recorded)
     for case in range(40):
         bodies, obstacles = random_scene(overlapping=bool(case % 2))
-        rotation = RNG.uniform(-3.0, 3.0, 3)  # clipped to the box: a strong kept rotation
-        scenes.append((bodies, obstacles, np.concatenate([RNG.uniform(-1.0, 1.0, 3), rotation, [0.4]])))
-
-    def run() -> list:
-        outcomes = []
-        for bodies, obstacles, action in scenes:
-            cbf = EllipsoidCBF(mode="translational", margin=0.001)
-            cbf.filter_protected(np.zeros(7), bodies, obstacles)
-            safe, report = cbf.filter_protected(action, bodies, obstacles)
-            outcomes.append((safe, report.feasible, report.fallback, report.rotation_scale, report.binding,
-                             report.rows_used, report.solver, cbf.virtual_states))
-        return outcomes
-
-    monkeypatch.setattr(EllipsoidCBF, "_breaks_a_row", recorded)
-    with_shortcut = run()
-    monkeypatch.setattr(EllipsoidCBF, "_breaks_a_row", lambda *args: False)
-    without = run()
-    assert len(skipped) >= 5 and set(skipped) == {"infeasible"}, skipped
-    for (safe, *report, zs), (safe_solver, *report_solver, zs_solver) in zip(with_shortcut, without):
-        np.testing.assert_allclose(safe, safe_solver, rtol=0.0, atol=1e-12)
-        np.testing.assert_allclose(zs, zs_solver, rtol=0.0, atol=1e-12)
-        assert report[:2] == report_solver[:2] and report[3:] == report_solver[3:]
-        assert report[2] == pytest.approx(report_solver[2], abs=1e-12)
+        action = np.concatenate([RNG.uniform(-1.0, 1.0, 3), RNG.uniform(-3.0, 3.0, 3), [0.4]])  # a strong kept rotation
+        cbf = EllipsoidCBF(mode="translational", margin=0.001)
+        cbf.filter_protected(np.zeros(7), bodies, obstacles)
+        cbf.filter_protected(action, bodies, obstacles)
+    decided = 0
+    for problem, size, count, rate in problems:
+        weights, reference, lower, upper, rows, norms, bounds = map(np.array, qp.problem_lists(problem, size, count))
+        rows = rows.reshape(count, size)
+        if not any(qp._certainly_infeasible(rows, norms, bounds, lower, upper, rate, np.eye(count)[i])
+                   for i in range(count)):
+            continue
+        decided += 1
+        y, active, certificate = np.empty(size + count), np.zeros(count), np.zeros(count)
+        assert qp._active_set(weights, reference, lower, upper, rows, norms, bounds, rate, y, active,
+                              certificate) == qp._INFEASIBLE
+        assert qp._daqp(problem, size, count, rate)[2] == "infeasible"
+    assert decided >= 5, decided
 
 
-@pytest.mark.parametrize(("excess", "breaks"), [(1e-12, False), (1e-3, True)])
-def test_a_row_breaks_only_past_what_the_solver_would_accept(excess: float, breaks: bool) -> None:
-    """x₁ ≥ 1 + excess (and x₂ ≥ 0.5) in the box |x| ≤ 1: 1e-12 past the box is within the residual DAQP's answers
-    are accepted with, 1e-3 is not. The filter's shortcut and :func:`solve_rows` agree on both."""
-    cbf = EllipsoidCBF(mode="translational")
-    qp_rows, norms, constants = [(1.0, 0.0, 0.0), (0.0, 1.0, 0.0)], [0.0, 0.0], [-(1.0 + excess), -0.5]
-    assert cbf._breaks_a_row(qp_rows, norms, constants) == breaks
-    weights, lower, upper = cbf._box
-    x, _, status, _, solver, _ = solve_rows(weights, [0.0, 0.0, 0.0], lower, upper, qp_rows, norms,
-                                            [-beta for beta in constants], cbf.max_virtual_rate)
-    assert solver == "daqp" and status == ("infeasible" if breaks else "optimal")
-    if not breaks:
+@pytest.mark.parametrize(("excess", "status"), [(1e-12, "optimal"), (1e-3, "infeasible")])
+def test_a_row_fails_everywhere_only_past_what_the_checks_accept(excess: float, status: str) -> None:
+    """x₁ ≥ 1 + excess (and x₂ ≥ 0.5) in the box |x| ≤ 1: 1e-12 past the box is within the residual an answer is
+    accepted with, 1e-3 is not. The compiled solve and DAQP agree on both."""
+    weights, reference, lower, upper = [0.04] * 3, [0.0] * 3, [-1.0] * 3, [1.0] * 3
+    rows, norms, bounds = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], [0.0, 0.0], [1.0 + excess, 0.5]
+    x, _, found, _, solver, _ = solve_rows(weights, reference, lower, upper, rows, norms, bounds, 10.0)
+    assert solver == "active_set" and found == status
+    assert qp._certainly_infeasible(np.array(rows), np.array(norms), np.array(bounds), np.array(lower),
+                                    np.array(upper), 10.0, np.array([1.0, 0.0])) == (status == "infeasible")
+    assert qp._daqp(packed_problem(weights, reference, lower, upper, rows, norms, bounds), 3, 2, 10.0)[2] == status
+    if status == "optimal":
         assert x == [1.0, 0.5, 0.0]
 
 
@@ -353,17 +411,35 @@ def test_translational_keep_never_lets_the_rotation_break_the_condition() -> Non
     assert checked == 400 and broken_before >= 4
 
 
-def test_a_solver_failure_stops_the_motion_and_is_reported(monkeypatch) -> None:
-    """DAQP raising inside an episode: no exception escapes, the motion stops, ``fallback == "solver"``."""
-    import aegis_gym.cbf.qp as qp_module
+def test_an_undecided_problem_goes_to_daqp_and_a_daqp_failure_stops_the_motion(monkeypatch) -> None:
+    """Where the active set leaves a problem undecided, DAQP's answer is applied (``solver == "daqp"``). DAQP raising
+    inside an episode is a failed solve, never an exception: the fallback (``fallback == "solver"``), and where its
+    relaxed QP fails too, the motion stops."""
+    position, quat = np.array([0.0, 0.0, 0.92]), matrix_to_quat(GRIPPER_DOWN)
+    obstacles = [Ellipsoid.sphere([0.13, 0.0, 1.0], 0.05), Ellipsoid.sphere([0.0, 0.19, 1.0], 0.05)]  # both 2 cm
+    action = np.array([1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.5])
+    safe, report = EllipsoidCBF().filter(action, position, quat, obstacles)
+    assert report.feasible and report.solver == "active_set" and len(report.binding) == 2
+    compiled = qp._solve_motion
+
+    def undecided(*args):
+        compiled(*args)  # the stage's problem is built
+        return qp._UNDECIDED
+
+    monkeypatch.setattr(qp, "_solve_motion", undecided)
+    daqp_safe, daqp_report = EllipsoidCBF().filter(action, position, quat, obstacles)
+    assert daqp_report.feasible and daqp_report.solver == "daqp" and daqp_report.binding == report.binding
+    np.testing.assert_allclose(daqp_safe, safe, rtol=0.0, atol=1e-9)
 
     def broken(*args, **kwargs):
         raise RuntimeError("solver crashed")
 
-    monkeypatch.setattr(qp_module.daqp, "solve", broken)
-    cbf = EllipsoidCBF()
-    position, quat = np.array([0.0, 0.0, 0.92]), matrix_to_quat(GRIPPER_DOWN)
-    obstacles = [Ellipsoid.sphere([0.13, 0.0, 1.0], 0.05), Ellipsoid.sphere([0.0, 0.19, 1.0], 0.05)]  # both 2 cm
-    safe, report = cbf.filter(np.array([1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.5]), position, quat, obstacles)
+    monkeypatch.setattr(qp.daqp, "solve", broken)
+    fallback_safe, fallback_report = EllipsoidCBF().filter(action, position, quat, obstacles)
+    # the fallback's relaxed QP goes to the active set: the rows were feasible, so it lands on the same answer
+    assert not fallback_report.feasible and fallback_report.fallback == "solver"
+    np.testing.assert_allclose(fallback_safe, safe, rtol=0.0, atol=1e-6)
+    monkeypatch.setattr(qp, "_solve_layout", lambda *args: qp._UNDECIDED)  # the relaxed QP goes to DAQP as well
+    stopped, report = EllipsoidCBF().filter(action, position, quat, obstacles)
     assert not report.feasible and report.fallback == "solver" and report.intervened
-    np.testing.assert_array_equal(safe, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5])
+    np.testing.assert_array_equal(stopped, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5])

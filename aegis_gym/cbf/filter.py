@@ -63,14 +63,13 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from itertools import chain
 from operator import is_, mul
 from typing import NamedTuple
 
 import numpy as np
 
 from aegis_gym.cbf.barrier import barrier_terms, shape_entries
-from aegis_gym.cbf.qp import RESIDUAL_TOLERANCE, least_violation, solve_rows
+from aegis_gym.cbf.qp import least_violation, pack_motion_rows, problem_lists, solve_motion_rows, solve_rows
 from aegis_gym.geometry import Ellipsoid
 from aegis_gym.checks import finite_array, positive_float, value_text
 from aegis_gym.geometry.rotations import quat_to_matrix, quat_to_matrix_entries
@@ -384,8 +383,6 @@ class EllipsoidCBF:
         self._obstacle_count = 0
         self._constants: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
         self._constant_sources: list[Ellipsoid] = []
-        self._box = (weights, [-self.action_bound] * self._motion,
-                     [self.action_bound] * self._motion)  # weights and bounds of the motion entries
 
     def reset(self) -> None:
         """Forget every pair's virtual vector (start of an episode)."""
@@ -608,53 +605,36 @@ class EllipsoidCBF:
         Returns:
             ``(safe action (7), σ per row, whether each row binds, outcome)``.
         """
-        bound, motion, count = self.action_bound, self._motion, len(rows)
-        keep = self._keep
+        bound, count, keep = self.action_bound, len(rows), self._keep
         if count == 1 and (keep or self._full) and max(map(abs, nominal[:6])) <= bound:
             fast = self._project(nominal, rows[0])  # the common case in plain floats
             if fast is not None:
                 return fast
-        _, _, coefficients, constants, _, _, norms = zip(*rows)  # _Row fields
         if self._full:
-            reference, rotation, scale = nominal[:6], _NO_ROTATION, 1.0
-            qp_rows = coefficients
+            rotation, scale = nominal[3:6], 1.0
         else:
-            reference = nominal[:3]
             rotation = ([-bound if value < -bound else (bound if value > bound else value) for value in nominal[3:6]]
                         if keep else _NO_ROTATION)
-            r0, r1, r2 = rotation
             scale = 1.0 if keep else 0.0
-            constants = [beta + c[3] * r0 + c[4] * r1 + c[5] * r2 for beta, c in zip(constants, coefficients)]
-            qp_rows = [c[:3] for c in coefficients]
-        clipped = not max(map(abs, nominal[:6] if self._full or keep else reference)) <= bound
-        if not math.isfinite(sum(constants) + sum(chain.from_iterable(coefficients)) + sum(norms)):
-            return self._stop(nominal, count, _Outcome(True, False, 0, "numerical", 0.0, clipped, "none"))
-        weights, lower, upper = self._box
-        bounds = [-beta for beta in constants]
-        rate = self.max_virtual_rate
-        reduce = keep and any(rotation)
-        if reduce and self._breaks_a_row(qp_rows, norms, constants):
-            status = "infeasible"
-        else:
-            x, sigmas, status, used, solver, active = solve_rows(weights, reference, lower, upper, qp_rows, norms,
-                                                                 bounds, rate)
+        clipped = not max(map(abs, nominal[:6] if self._full or keep else nominal[:3])) <= bound
+        _, _, coefficients, constants, _, _, norms = zip(*rows)  # _Row fields
+        packed = pack_motion_rows(coefficients, constants, norms, [*nominal[:3], *rotation])
+        free, rate = self._motion, self.max_virtual_rate
+        # translational keep: if the kept rotation r makes the rows infeasible, the rotation becomes s·r, s ∈ [0, 1],
+        # priced like the rotation it removes
+        for scaled in (False, True) if keep and any(rotation) else (False,):
+            x, sigmas, status, used, solver, active, problem = solve_motion_rows(
+                packed, count, free, scaled, self._weight, self._rotation_weight, bound, rate)
+            if status == "numerical":
+                return self._stop(nominal, count, _Outcome(True, False, 0, "numerical", 0.0, clipped, "none"))
             if status == "optimal":
-                return (self._action(x, rotation, scale, nominal), sigmas, active,
-                        _Outcome(solver != "none", True, used, "none", scale, clipped, solver))
-        if reduce:  # the rotation becomes s·r, s ∈ [0, 1], priced like the rotation it removes
-            turns = [c[3] * r0 + c[4] * r1 + c[5] * r2 for c in coefficients]
-            weights = [*weights, self._rotation_weight * (r0 * r0 + r1 * r1 + r2 * r2)]
-            reference, lower, upper = [*reference, 1.0], [*lower, 0.0], [*upper, 1.0]
-            qp_rows = [(*row, turn) for row, turn in zip(qp_rows, turns)]
-            bounds = [value + turn for value, turn in zip(bounds, turns)]
-            x, sigmas, status, used, solver, active = solve_rows(weights, reference, lower, upper, qp_rows, norms,
-                                                                 bounds, rate)
-            if status == "optimal":
-                return (self._action(x, rotation, x[motion], nominal), sigmas, active,
-                        _Outcome(True, True, used, "none", x[motion], clipped, solver))
+                applied = x[free] if scaled else scale
+                return (self._action(x, rotation, applied, nominal), sigmas, active,
+                        _Outcome(scaled or solver != "none", True, used, "none", applied, clipped, solver))
         reason = "infeasible" if status == "infeasible" else "solver"
         # Fallback, by its definition: the smallest worst violation s* (an LP), then the QP with every row
-        # relaxed by s* (the closest action among the least violating ones).
+        # relaxed by s* (the closest action among the least violating ones), on the last stage's problem.
+        weights, reference, lower, upper, qp_rows, norms, bounds = problem_lists(problem, free + scaled, count)
         worst = least_violation(lower, upper, qp_rows, norms, bounds, rate)
         if worst is None:
             return self._stop(nominal, count, _Outcome(True, False, count, "solver", 0.0, clipped, "none"))
@@ -666,21 +646,9 @@ class EllipsoidCBF:
                   for row, norm, sigma, bound in zip(qp_rows, norms, sigmas, bounds)]
         if status != "optimal":
             return self._stop(nominal, count, _Outcome(True, False, used, "solver", 0.0, clipped, solver))
-        scale = x[motion] if reduce else scale
+        scale = x[free] if scaled else scale
         return (self._action(x, rotation, scale, nominal), sigmas, active,
                 _Outcome(True, False, used, reason, scale, clipped, solver))
-
-    def _breaks_a_row(self, qp_rows: Sequence[Sequence[float]], norms: Sequence[float], constants: list[float]) -> bool:
-        """Translational keep: some row fails everywhere in the box (the kept rotation's usual way of making the QP
-        infeasible), by more than the QP's residual tolerance and an answer's rounding past the box could hide, so
-        :func:`~aegis_gym.cbf.qp.solve_rows` could only report it infeasible."""
-        bound, rate = self.action_bound, self.max_virtual_rate
-        reach = 2.0 * RESIDUAL_TOLERANCE * (1.0 + max(bound, rate))  # how far past the box an accepted answer lies
-        motion_reach, sigma_reach = bound + reach, rate + reach
-        tolerance = RESIDUAL_TOLERANCE * (1.0 + max(map(abs, constants)))
-        return any(beta < 0.0
-                   and beta + tolerance + motion_reach * (abs(c0) + abs(c1) + abs(c2)) + sigma_reach * norm < 0.0
-                   for (c0, c1, c2), norm, beta in zip(qp_rows, norms, constants))
 
     @staticmethod
     def _stop(nominal: list[float], count: int, outcome: _Outcome) -> tuple[list[float], list[float], list, _Outcome]:

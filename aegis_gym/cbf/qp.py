@@ -4,23 +4,46 @@
     subject to cᵢ·x + tᵢσᵢ ≥ bᵢ   (one row i per protected-body/obstacle pair)
                lower ≤ x ≤ upper,   0 ≤ σᵢ ≤ σ_max
 
-x holds the motion (and, in the filter's second tries, a rotation scale or a common slack); σᵢ
-is row i's own virtual-vector slack, so the row matrix is [C | diag(t)].
+x holds the motion (and, in the filter's second tries, a rotation scale); σᵢ is row i's own
+virtual-vector slack, so the row matrix is [C | diag(t)].
 
-- **One row** (:func:`one_row`, for any diagonal-weight box QP with one row a·y ≥ b): exact.
-  The KKT conditions give y(λ) = clip(r + λ·a/w, lower, upper) for the row's multiplier λ ≥ 0,
-  and φ(λ) = a·y(λ) is continuous, non-decreasing and piecewise linear with a breakpoint
-  wherever a coordinate reaches or leaves a bound. λ = 0 when the clipped reference satisfies
-  the row; otherwise a walk over the sorted breakpoints solves φ(λ) = b; the row is infeasible
-  exactly when sup φ = Σ aⱼ·(upperⱼ if aⱼ > 0 else lowerⱼ) < b.
-- **Several rows**: the box projection of the reference (σ = 0) is the answer when it satisfies
-  every row. When exactly one row fails there and every other row holds everywhere in the box
-  (min over the box of cᵢ·x ≥ bᵢ: it cannot bind), that row alone is solved exactly. Otherwise all
-  rows go to DAQP (a dual active-set solver, called through its own Python API, which costs a
-  few microseconds where a generic front end costs tens); an inactive row costs DAQP about as
-  much as testing whether it could be dropped, so no other rows are dropped. DAQP's answer is accepted only when
-  every row and bound holds to :data:`RESIDUAL_TOLERANCE`; entries that overshoot a bound by
-  rounding are then set onto it, so an answer never leaves the box.
+A solve is one compiled call (numba, :func:`_solve_layout`) on the problem packed into one array
+(:func:`pack_problem`; the filter's stage problems are built from its rows inside the call, by
+:func:`solve_motion_rows`). At the filter's 8 rows the Python around a solver (lists, packing,
+checks, a solver's wrapper) cost several times the arithmetic, so every stage below runs inside
+that call:
+
+- **No row binds**: the box projection of the reference (σ = 0) is the answer when it satisfies
+  every row.
+- **One row** binds when exactly one fails there and every other holds everywhere in the box
+  (min over the box of cᵢ·x ≥ bᵢ): that row alone is solved exactly (:func:`one_row`, for any
+  diagonal-weight box QP with one row a·y ≥ b). The KKT conditions give y(λ) = clip(r + λ·a/w,
+  lower, upper) for the row's multiplier λ ≥ 0, and φ(λ) = a·y(λ) is continuous, non-decreasing
+  and piecewise linear with a breakpoint wherever a coordinate reaches or leaves a bound: a walk
+  over the sorted breakpoints solves φ(λ) = b, and the row is infeasible exactly when
+  sup φ = Σ aⱼ·(upperⱼ if aⱼ > 0 else lowerⱼ) < b.
+- **A row that fails everywhere**: when some row's maximum over the box, widened by what an
+  accepted answer may overshoot it, is below its bound by more than the residual tolerance, the
+  rows are infeasible; nothing is solved.
+- **Several rows**: a dual active-set method (Goldfarb and Idnani, 1983) on y = [x, σ] in the
+  scaled variables u = √h·(y − y_ref) (h = [w, 1]), where the objective is ½‖u‖²: it starts at
+  the unconstrained minimum and adds the most violated row or bound (normals of unit length;
+  violations past :data:`_VIOLATION_TOLERANCE` count) one at a time, each step exact for its
+  active set, dropping a member whose multiplier would turn negative. It ends at the optimum in
+  finitely many steps, or, when the rows are infeasible, at a constraint that depends on the
+  active ones with multipliers of one sign: a Farkas certificate. Chosen because it is exact (the
+  answer solves the KKT system of its final active set to rounding, like DAQP's, which is the same
+  kind of method), finite, and detects infeasibility from the same steps; with H = I in u the
+  factor of the active normals is an orthogonal matrix updated by Givens rotations on vectors of
+  at most 6 + m entries. (A semismooth Newton on the row multipliers, y(λ) = clip(...), would need
+  a line search for convergence and a separate test for infeasibility.)
+- **Checks**: an active-set answer counts only when every row and bound holds to
+  :data:`RESIDUAL_TOLERANCE`; entries that overshoot a bound by rounding are then set onto it, so
+  an answer never leaves the box. Its infeasibility counts only when the rows the certificate
+  combines, so combined, fail everywhere in the widened box by more than the tolerance. Anything
+  else (a certificate too weak, an answer that fails its check, :data:`_STEP_LIMIT` reached) is
+  handed to DAQP (a dual active-set solver in C, called through its own Python API): the solver
+  this one replaced, kept as the second opinion; ``solver`` then says ``"daqp"``.
 
 Infeasible or failed problems are reported (``found = False``), never raised; malformed input to
 :func:`solve_cbf_qp` raises ``ValueError``.
@@ -34,24 +57,38 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from itertools import chain
-from operator import ge, mul, sub
-from typing import NamedTuple
 
 import daqp
+import numba
 import numpy as np
 
 from aegis_gym.checks import finite_array, positive_float, value_text
 
-__all__ = ["RESIDUAL_TOLERANCE", "CBFQPSolution", "one_row", "solve_cbf_qp"]
+__all__ = ["RESIDUAL_TOLERANCE", "SOLVERS", "CBFQPSolution", "one_row", "solve_cbf_qp"]
 
 RESIDUAL_TOLERANCE = 1e-8
-"""DAQP's answer counts when every row and bound holds to this (times 1 + the largest |bound|)."""
+"""An answer counts when every row and bound holds to this (times 1 + the largest |bound|)."""
+
+SOLVERS = ("none", "closed_form", "active_set", "daqp")
+"""What solved a problem: the box projection of the reference, the one-row walk, the dual active set, DAQP."""
 
 DAQP_SETTINGS = {"primal_tol": 1e-10}
 """DAQP's default primal tolerance (1e-6) is looser than the residual check above."""
 
-_PACKED_ROWS = 4
-"""From this many rows on, :func:`solve_rows` packs them into an array before testing them (below, floats cost less)."""
+_VIOLATION_TOLERANCE = 1e-11
+"""The active set adds a row or bound violated by more than this (times 1 + |offset|), in the scaled variables."""
+_DEPENDENCE = 1e-20
+"""A constraint depends on the active ones when its normal's part outside their span is below this (squared; unit normals)."""
+_CANCELLED = 1e-12
+"""A certificate's combined coefficient of x within this share of its terms' magnitude is rounding: zero."""
+_STEP_LIMIT = 8
+"""The active set hands a problem to DAQP after this many steps per constraint (it takes about two per member)."""
+
+_OPTIMAL, _INFEASIBLE, _UNDECIDED, _NUMERICAL = 0, 1, 2, 3
+_STATUSES = ("optimal", "infeasible", "failed", "numerical")
+"""The compiled solve's status codes, by index (``_UNDECIDED`` never leaves this module: DAQP decides)."""
+_NONE, _CLOSED_FORM, _ACTIVE_SET = 0, 1, 2
+"""Indices into :data:`SOLVERS`."""
 
 
 @dataclass(slots=True)
@@ -65,7 +102,7 @@ class CBFQPSolution:
         status: ``"optimal"``, ``"infeasible"`` (no point of the box satisfies the rows) or
             ``"failed"`` (the solver stopped without an acceptable answer).
         rows_used: rows handed to a solver (1 when the others cannot bind, see above).
-        solver: ``"none"`` (the box projection of the reference), ``"closed_form"`` or ``"daqp"``.
+        solver: one of :data:`SOLVERS` (``"none"``: the box projection of the reference).
         active: (m,) bool, the rows with a non-zero multiplier at the answer (they bind it).
     """
 
@@ -127,9 +164,8 @@ def solve_cbf_qp(
         raise ValueError(f"tangent_norms must be >= 0; got {value_text(tangent_norms)}")
     if np.any(lower > upper):
         raise ValueError(f"lower must be <= upper; got lower {value_text(lower)}, upper {value_text(upper)}")
-    x, sigma, status, used, solver, active = solve_rows(weights.tolist(), reference.tolist(), lower.tolist(),
-                                                        upper.tolist(), rows.tolist(), tangent_norms.tolist(),
-                                                        bounds.tolist(), rate)
+    problem = np.concatenate([weights, reference, lower, upper, rows.ravel(), tangent_norms, bounds])
+    x, sigma, status, used, solver, active = _solve_packed(problem, size, count, rate)
     return CBFQPSolution(np.array(x), np.array(sigma), status == "optimal", status, used, solver,
                          np.array(active, dtype=bool))
 
@@ -144,40 +180,87 @@ def solve_rows(
     bounds: list[float],
     max_virtual_rate: float,
 ) -> tuple[list[float], list[float], str, int, str, list[bool]]:
-    """:func:`solve_cbf_qp` on unchecked plain lists (the filter's hot path).
-
-    From :data:`_PACKED_ROWS` rows on, the rows and the box projection of the reference are packed
-    into one array (``struct`` costs a fraction of numpy's list conversion): testing every row is
-    one product, and DAQP's row matrix is copied from it. Fewer rows stay in plain floats.
+    """:func:`solve_cbf_qp` on unchecked plain lists (the filter's fallback), packed with ``struct``.
 
     Returns:
         ``(x, σ, status, rows_used, solver, active rows)``.
     """
-    count = len(rows)
-    start = [lo if r < lo else (hi if r > hi else r) for r, lo, hi in zip(reference, lower, upper)]
-    if count == 1:
-        if sum(map(mul, rows[0], start)) >= bounds[0]:
-            return start, [0.0], "optimal", 0, "none", [False]
-        return _closed_form(0, weights, reference, lower, upper, rows, tangent_norms, bounds, max_virtual_rate, start)
-    if count < _PACKED_ROWS:
-        coefficients = rows
-        holds = [sum(map(mul, row, start)) >= bound for row, bound in zip(rows, bounds)]
-    else:
-        packed = np.empty((count + 1, len(start)))  # C, then the start: one conversion
-        _packer(packed.size).pack_into(packed, 0, *chain.from_iterable(rows), *start)
-        coefficients = packed[:count]
-        holds = list(map(ge, coefficients.dot(packed[count]).tolist(), bounds))
-    failing = holds.count(False)
-    if not failing:
-        return start, [0.0] * count, "optimal", 0, "none", [False] * count
-    if failing == 1:  # the others may all hold in the whole box: then they cannot bind
-        i = holds.index(False)
-        if all(_box_minimum(rows[j], lower, upper) >= bounds[j] for j in range(count) if j != i):
-            return _closed_form(i, weights, reference, lower, upper, rows, tangent_norms, bounds, max_virtual_rate,
-                                start)
-    x, sigma, status, active = _daqp(weights, reference, lower, upper, coefficients, tangent_norms, bounds,
-                                     max_virtual_rate)
-    return x, sigma, status, count, "daqp", active
+    size, count = len(weights), len(rows)
+    problem = np.empty(_layout_size(size, count))
+    _packer(problem.size).pack_into(problem, 0, *weights, *reference, *lower, *upper, *chain.from_iterable(rows), *tangent_norms,
+                                    *bounds)
+    return _solve_packed(problem, size, count, max_virtual_rate)
+
+
+def pack_motion_rows(coefficients: Sequence[Sequence[float]], constants: Sequence[float], tangent_norms: Sequence[float],
+                     motion: Sequence[float]) -> np.ndarray:
+    """[C (m × 6), β (m), t (m), motion (6)] in one array for :func:`solve_motion_rows` (one ``struct`` call)."""
+    packed = np.empty(8 * len(constants) + 6)
+    _packer(packed.size).pack_into(packed, 0, *chain.from_iterable(coefficients), *constants, *tangent_norms, *motion)
+    return packed
+
+
+def solve_motion_rows(
+    packed: np.ndarray,
+    count: int,
+    free: int,
+    scaled: bool,
+    weight: float,
+    rotation_weight: float,
+    action_bound: float,
+    max_virtual_rate: float,
+) -> tuple[list[float], list[float], str, int, str, list[bool], np.ndarray]:
+    """One stage of the filter's QP (:mod:`aegis_gym.cbf.filter`), built from its rows in the compiled call.
+
+    ``packed`` (:func:`pack_motion_rows`) holds [C (count × 6), β (count), t (count), m (6)]: rows cᵢ·ξ + tᵢσᵢ + βᵢ ≥ 0 on the
+    six motion entries ξ of the action, and the motion m the stage starts from. The decision x is
+    ξ's first ``free`` entries (6 or 3, reference m[:free], weights ``weight`` on translation and
+    ``rotation_weight`` on rotation entries, box ±``action_bound``). With ``free = 3`` the rotation
+    entries are fixed: at m[3:6], a known term of every row, or, when ``scaled``, at s·m[3:6] with
+    s ∈ [0, 1] one more decision (weight ``rotation_weight``·‖m[3:6]‖², reference 1).
+
+    Returns:
+        ``(x, σ, status, rows_used, solver, active rows, problem)``: status ``"numerical"`` when a
+        row is not finite; ``problem`` is the stage's problem in the layout of :func:`problem_lists`.
+    """
+    size = free + scaled
+    problem = np.empty(_layout_size(size, count))
+    out = np.empty(size + 2 * count + 2)
+    status = _solve_motion(packed, count, free, scaled, weight, rotation_weight, action_bound, max_virtual_rate,
+                           problem, out)
+    if status == _NUMERICAL:
+        return [], [], "numerical", 0, "none", [], problem
+    return (*_answer(status, out, problem, size, count, max_virtual_rate), problem)
+
+
+def problem_lists(problem: np.ndarray, size: int, count: int) -> tuple[list, ...]:
+    """``(weights, reference, lower, upper, rows, tangent_norms, bounds)`` of a packed problem, as lists.
+
+    The layout is [w, r, lower, upper (size each), C (count × size, row-major), t, b (count each)].
+    """
+    corner = 4 * size + count * size
+    values = problem.tolist()
+    return (values[:size], values[size:2 * size], values[2 * size:3 * size], values[3 * size:4 * size],
+            problem[4 * size:corner].reshape(count, size).tolist(), values[corner:corner + count],
+            values[corner + count:])
+
+
+def _solve_packed(problem: np.ndarray, size: int, count: int,
+                  rate: float) -> tuple[list[float], list[float], str, int, str, list[bool]]:
+    out = np.empty(size + 2 * count + 2)
+    return _answer(_solve_layout(problem, size, count, rate, out), out, problem, size, count, rate)
+
+
+def _answer(status: int, out: np.ndarray, problem: np.ndarray, size: int, count: int,
+            rate: float) -> tuple[list[float], list[float], str, int, str, list[bool]]:
+    """The compiled solve's output as lists; DAQP's answer where the active set left the problem undecided."""
+    if status == _UNDECIDED:
+        x, sigma, text, active = _daqp(problem, size, count, rate)
+        return x, sigma, text, count, "daqp", active
+    values = out.tolist()
+    total = size + count
+    return (values[:size], values[size:total], _STATUSES[status], int(values[-1]), SOLVERS[int(values[-2])],
+            list(map(bool, values[total:total + count])))
 
 
 def least_violation(
@@ -231,148 +314,444 @@ def one_row(
         >>> [round(v, 6) for v in y], round(lam, 6)  # y₂ stops at 0.2; y₁ takes the rest
         ([0.8, 0.2], 0.8)
     """
-    y = [lo if r < lo else (hi if r > hi else r) for r, lo, hi in zip(reference, lower, upper)]
-    value = sum(map(mul, row, y))
+    arrays = [np.asarray(value, dtype=np.float64) for value in (row, weights, reference, lower, upper)]
+    y = np.empty(arrays[0].size)
+    lam = _one_row(*arrays, float(bound), y)
+    return (None, lam) if math.isnan(lam) else (y.tolist(), lam)
+
+
+# --- compiled (numba): every function below runs inside one call per solve -------------------------------------
+
+
+@numba.njit(cache=True)
+def _solve_motion(packed, count, free, scaled, weight, rotation_weight, bound, rate, problem, out):
+    """:func:`solve_motion_rows`: the stage's problem into ``problem``, then :func:`_solve_layout`."""
+    for value in packed[:8 * count]:
+        if not math.isfinite(value):
+            return _NUMERICAL
+    size = free + scaled
+    corner = 4 * size + count * size
+    motion = packed[8 * count:]
+    for j in range(size):
+        problem[j] = weight if j < 3 else rotation_weight
+        problem[size + j] = motion[j] if j < free else 1.0
+        problem[2 * size + j] = -bound if j < free else 0.0
+        problem[3 * size + j] = bound if j < free else 1.0
+    if scaled:  # the rotation's weight times ‖m[3:6]‖²
+        problem[free] = rotation_weight * (motion[3] * motion[3] + motion[4] * motion[4] + motion[5] * motion[5])
+    for i in range(count):
+        coefficients = packed[6 * i:6 * i + 6]
+        constant, turn = packed[6 * count + i], 0.0
+        for j in range(free, 6):  # the fixed rotation's share of the row
+            constant += coefficients[j] * motion[j]
+            turn += coefficients[j] * motion[j]
+        for j in range(free):
+            problem[4 * size + i * size + j] = coefficients[j]
+        if scaled:
+            problem[4 * size + i * size + free] = turn
+        problem[corner + i] = packed[7 * count + i]
+        problem[corner + count + i] = -packed[6 * count + i] if scaled else -constant
+    return _solve_layout(problem, size, count, rate, out)
+
+
+@numba.njit(cache=True)
+def _solve_layout(problem, size, count, rate, out):
+    """Solve the packed problem (layout of :func:`problem_lists`); return the status code.
+
+    Writes ``out`` = [y = (x, σ) (size + count), active rows (count, 0/1), solver index, rows used].
+    """
+    weights, reference = problem[:size], problem[size:2 * size]
+    lower, upper = problem[2 * size:3 * size], problem[3 * size:4 * size]
+    corner = 4 * size + count * size
+    rows = problem[4 * size:corner].reshape((count, size))
+    norms, bounds = problem[corner:corner + count], problem[corner + count:corner + 2 * count]
+    total = size + count
+    y, active = out[:total], out[total:total + count]
+    y[:] = 0.0
+    active[:] = 0.0
+    for j in range(size):
+        y[j] = min(max(reference[j], lower[j]), upper[j])
+    failing, index = 0, -1
+    for i in range(count):
+        if not _dot(rows[i], y, size) >= bounds[i]:
+            failing += 1
+            index = i
+    out[-2], out[-1] = _NONE, 0
+    if failing == 0:
+        return _OPTIMAL
+    if failing == 1:  # the others may all hold in the whole box: then they cannot bind
+        alone = True
+        for i in range(count):
+            if i != index and not _box_minimum(rows[i], lower, upper) >= bounds[i]:
+                alone = False
+                break
+        if alone:
+            out[-2], out[-1] = _CLOSED_FORM, 1
+            return _row_alone(index, weights, reference, lower, upper, rows, norms, bounds, rate, y, active)
+    out[-2], out[-1] = _ACTIVE_SET, count
+    multipliers = np.zeros(count)
+    for i in range(count):
+        multipliers[i] = 1.0
+        if _certainly_infeasible(rows, norms, bounds, lower, upper, rate, multipliers):
+            return _INFEASIBLE
+        multipliers[i] = 0.0
+    status = _active_set(weights, reference, lower, upper, rows, norms, bounds, rate, y, active, multipliers)
+    if status == _INFEASIBLE:
+        return _INFEASIBLE if _certainly_infeasible(rows, norms, bounds, lower, upper, rate, multipliers) else _UNDECIDED
+    if status == _OPTIMAL and not _accept(rows, norms, bounds, lower, upper, rate, y):
+        return _UNDECIDED
+    return status
+
+
+@numba.njit(cache=True)
+def _row_alone(index, weights, reference, lower, upper, rows, norms, bounds, rate, y, active):
+    """Row ``index`` alone, exactly (:func:`_one_row` on [x, σᵢ]); every other σ stays 0."""
+    size = weights.size
+    extended = np.empty((5, size + 1))  # the row, weights, reference, lower and upper of [x, σᵢ]
+    extended[0, :size], extended[0, size] = rows[index], norms[index]
+    extended[1, :size], extended[1, size] = weights, 1.0
+    extended[2, :size], extended[2, size] = reference, 0.0
+    extended[3, :size], extended[3, size] = lower, 0.0
+    extended[4, :size], extended[4, size] = upper, rate
+    answer = np.empty(size + 1)
+    lam = _one_row(extended[0], extended[1], extended[2], extended[3], extended[4], bounds[index], answer)
+    if math.isnan(lam):
+        return _INFEASIBLE
+    y[:size] = answer[:size]
+    y[size + index] = answer[size]
+    active[index] = 1.0 if lam > 0.0 else 0.0
+    return _OPTIMAL
+
+
+@numba.njit(cache=True)
+def _one_row(row, weights, reference, lower, upper, bound, y):
+    """:func:`one_row` into ``y``; returns λ (NaN when infeasible)."""
+    size = row.size
+    value = 0.0
+    for j in range(size):
+        y[j] = min(max(reference[j], lower[j]), upper[j])
+        value += row[j] * y[j]
     if value >= bound:
-        return y, 0.0
-    if -_box_minimum([-a for a in row], lower, upper) < bound:
-        return None, math.nan
+        return 0.0
+    if -_box_minimum(-row, lower, upper) < bound:
+        return math.nan
     # Coordinate j moves (slope aⱼ²/wⱼ) for λ between the two values at which it meets a bound.
-    events = []
+    at, change = np.empty(2 * size), np.empty(2 * size)
+    events = 0
     slope = 0.0
-    for a, w, r, lo, hi in zip(row, weights, reference, lower, upper):
+    for j in range(size):
+        a, w, r = row[j], weights[j], reference[j]
         if a == 0.0:
             continue
-        at_lower, at_upper = (lo - r) * w / a, (hi - r) * w / a
+        at_lower, at_upper = (lower[j] - r) * w / a, (upper[j] - r) * w / a
         enter, leave = (at_lower, at_upper) if at_lower < at_upper else (at_upper, at_lower)
         if leave <= 0.0:
             continue
         if enter > 0.0:
-            events.append((enter, a * a / w))
+            at[events], change[events] = enter, a * a / w
+            events += 1
         else:
             slope += a * a / w
         if leave < math.inf:
-            events.append((leave, -a * a / w))
-    events.sort()
+            at[events], change[events] = leave, -a * a / w
+            events += 1
     lam = 0.0
-    for at, change in events:
-        reach = value + slope * (at - lam)
+    for event in np.argsort(at[:events], kind="mergesort"):
+        reach = value + slope * (at[event] - lam)
         if reach >= bound:
             break
-        value, lam = reach, at
-        slope += change
+        value, lam = reach, at[event]
+        slope += change[event]
     if slope > 0.0:  # else the row holds with equality only at the box corner reached at λ
         lam += (bound - value) / slope
-    y = [lo if v < lo else (hi if v > hi else v)
-         for v, lo, hi in ((r + lam * a / w, lo, hi) for a, w, r, lo, hi in zip(row, weights, reference, lower, upper))]
-    return y, lam
+    for j in range(size):
+        y[j] = min(max(reference[j] + lam * row[j] / weights[j], lower[j]), upper[j])
+    return lam
 
 
-def _closed_form(
-    index: int,
-    weights: list[float],
-    reference: list[float],
-    lower: list[float],
-    upper: list[float],
-    rows: Sequence[Sequence[float]],
-    tangent_norms: list[float],
-    bounds: list[float],
-    max_virtual_rate: float,
-    start: list[float],
-) -> tuple[list[float], list[float], str, int, str, list[bool]]:
-    """Row ``index`` alone, exactly (:func:`one_row` on [x, σᵢ]); every other σ stays 0."""
-    count = len(rows)
-    sigma, active = [0.0] * count, [False] * count
-    y, lam = one_row([*rows[index], tangent_norms[index]], [*weights, 1.0], [*reference, 0.0], [*lower, 0.0],
-                     [*upper, max_virtual_rate], bounds[index])
-    if y is None:
-        return start, sigma, "infeasible", 1, "closed_form", active
-    sigma[index], active[index] = y.pop(), lam > 0.0
-    return y, sigma, "optimal", 1, "closed_form", active
+@numba.njit(cache=True)
+def _active_set(weights, reference, lower, upper, rows, norms, bounds, rate, y, active, certificate):
+    """The dual active-set method of the module docstring on y = [x, σ].
 
+    Constraints, each n·u ≥ offset with a unit normal n in the scaled variables u: rows 0..m−1,
+    then the lower bounds of y, then its upper bounds (normal −eⱼ). Keeps u = Σ multipliers·normals
+    (the stationarity of ½‖u‖²) and the factorisation [normals of the members] = J[:, :q]·R, J
+    orthogonal and R upper triangular.
 
-def _daqp(
-    weights: list[float],
-    reference: list[float],
-    lower: list[float],
-    upper: list[float],
-    coefficients: np.ndarray | Sequence[Sequence[float]],
-    tangent_norms: list[float],
-    bounds: list[float],
-    max_virtual_rate: float,
-) -> tuple[list[float], list[float], str, list[bool]]:
-    """Several rows (C = ``coefficients``, an array or the rows) through DAQP on y = [x, σ]; the answer is checked
-    against every row and bound."""
-    size, count = len(weights), len(coefficients)
+    Returns ``_OPTIMAL`` (``y`` and ``active`` written), ``_INFEASIBLE`` (``certificate`` holds the
+    rows' multipliers of a Farkas certificate, in the rows' own units) or ``_UNDECIDED`` (step limit).
+    """
+    size, count = weights.size, bounds.size
     total = size + count
-    box = _box(tuple(lower), tuple(upper), max_virtual_rate, count)
-    vectors = np.empty(2 * (total + count))  # [linear term | lower bounds: y's, then the rows' | t], one conversion
-    box.packer.pack_into(vectors, 0, *[-w * r for w, r in zip(weights, reference)], *box.between, *bounds,
-                         *tangent_norms)
+    constraints = count + 2 * total
+    scale, origin = np.ones(total), np.zeros(total)
+    low, high = np.zeros(total), np.full(total, rate)
+    for j in range(size):
+        scale[j], origin[j], low[j], high[j] = math.sqrt(weights[j]), reference[j], lower[j], upper[j]
+    normals, lengths, offsets = np.zeros((count, total)), np.zeros(count), np.empty(constraints)
+    for i in range(count):
+        offset, length = bounds[i], norms[i] * norms[i]
+        for j in range(size):
+            normals[i, j] = rows[i, j] / scale[j]
+            length += normals[i, j] * normals[i, j]
+            offset -= rows[i, j] * reference[j]
+        normals[i, size + i] = norms[i]
+        length = math.sqrt(length)
+        lengths[i] = length
+        if length > 0.0:
+            normals[i] /= length
+            offsets[i] = offset / length
+        else:  # 0 ≥ b: never added; the checks decide
+            offsets[i] = -math.inf
+    for j in range(total):
+        offsets[count + j] = scale[j] * (low[j] - origin[j])
+        offsets[count + total + j] = -scale[j] * (high[j] - origin[j])
+    u = np.zeros(total)
+    factor, triangle = np.eye(total), np.zeros((total, total))
+    members, multipliers = np.empty(total, np.int64), np.zeros(total + 1)
+    member = np.zeros(constraints, np.bool_)
+    d, step, direction = np.empty(total), np.empty(total), np.empty(total)
+    q, steps = 0, 0
+    while True:
+        added, worst = -1, 0.0
+        for k in range(constraints):
+            if member[k]:
+                continue
+            slack = _slack(k, count, total, normals, offsets, u)
+            if slack < -_VIOLATION_TOLERANCE * (1.0 + abs(offsets[k])) and slack < worst:
+                added, worst = k, slack
+        if added < 0:
+            break
+        multipliers[q] = 0.0
+        while True:
+            steps += 1
+            if steps > _STEP_LIMIT * constraints:
+                return _UNDECIDED
+            if added < count:
+                for c in range(total):
+                    d[c] = _column_dot(factor, c, normals[added])
+            else:
+                sign = 1.0 if added < count + total else -1.0
+                d[:] = sign * factor[(added - count) % total]
+            beyond = 0.0  # ‖d[q:]‖²: the new normal's part outside the members' span
+            for c in range(q, total):
+                beyond += d[c] * d[c]
+            for k in range(total):
+                value = 0.0
+                for c in range(q, total):
+                    value += factor[k, c] * d[c]
+                step[k] = value
+            for row in range(q - 1, -1, -1):  # direction = R⁻¹·d[:q]: the members' multipliers per unit step
+                value = d[row]
+                for c in range(row + 1, q):
+                    value -= triangle[row, c] * direction[c]
+                direction[row] = value / triangle[row, row]
+            partial, leaving = math.inf, -1
+            for row in range(q):
+                if direction[row] > 0.0 and multipliers[row] / direction[row] < partial:
+                    partial, leaving = multipliers[row] / direction[row], row
+            full = -_slack(added, count, total, normals, offsets, u) / beyond if beyond > _DEPENDENCE else math.inf
+            if full == math.inf and partial == math.inf:  # added = Σ direction·members with direction ≤ 0
+                certificate[:] = 0.0
+                if added < count:
+                    certificate[added] = 1.0 / lengths[added]
+                for row in range(q):
+                    if members[row] < count:
+                        certificate[members[row]] -= direction[row] / lengths[members[row]]
+                return _INFEASIBLE
+            length = min(full, partial)
+            if full < math.inf:
+                u += length * step
+            multipliers[:q] -= length * direction[:q]
+            multipliers[q] += length
+            if full <= partial:
+                _add(d, factor, triangle, q)
+                members[q], member[added] = added, True
+                q += 1
+                break
+            member[members[leaving]] = False
+            _remove(leaving, factor, triangle, members, multipliers, q)
+            q -= 1
+    for j in range(total):
+        y[j] = origin[j] + u[j] / scale[j]
+    for row in range(q):
+        if members[row] < count and multipliers[row] > 0.0:
+            active[members[row]] = 1.0
+    return _OPTIMAL
+
+
+@numba.njit(cache=True)
+def _slack(k, count, total, normals, offsets, u):
+    """n·u − offset of constraint ``k`` (see :func:`_active_set`)."""
+    if k < count:
+        return _dot(normals[k], u, u.size) - offsets[k]
+    if k < count + total:
+        return u[k - count] - offsets[k]
+    return -u[k - count - total] - offsets[k]
+
+
+@numba.njit(cache=True)
+def _add(d, factor, triangle, q):
+    """A new member with d = Jᵀn: rotate J's columns q.. so that d[q + 1:] = 0, then R's column q is d[:q + 1]."""
+    total = d.size
+    for c in range(total - 1, q, -1):
+        if d[c] != 0.0:
+            cosine, sine = _givens(d[c - 1], d[c])
+            d[c - 1], d[c] = math.hypot(d[c - 1], d[c]), 0.0
+            _rotate_columns(factor, c - 1, cosine, sine)
+    triangle[:q + 1, q] = d[:q + 1]
+
+
+@numba.njit(cache=True)
+def _remove(leaving, factor, triangle, members, multipliers, q):
+    """Member ``leaving`` out: its column of R goes, rotations bring R back to triangular (J along)."""
+    for c in range(leaving, q - 1):
+        triangle[:q, c] = triangle[:q, c + 1]
+        members[c], multipliers[c] = members[c + 1], multipliers[c + 1]
+    multipliers[q - 1] = multipliers[q]  # the constraint being added
+    triangle[:q, q - 1] = 0.0
+    for c in range(leaving, q - 1):
+        if triangle[c + 1, c] != 0.0:
+            cosine, sine = _givens(triangle[c, c], triangle[c + 1, c])
+            for k in range(c, q - 1):
+                first, second = triangle[c, k], triangle[c + 1, k]
+                triangle[c, k], triangle[c + 1, k] = cosine * first + sine * second, cosine * second - sine * first
+            _rotate_columns(factor, c, cosine, sine)
+
+
+@numba.njit(cache=True)
+def _givens(first, second):
+    """(cos, sin) of the rotation taking (first, second) to (‖·‖, 0)."""
+    norm = math.hypot(first, second)
+    return first / norm, second / norm
+
+
+@numba.njit(cache=True)
+def _rotate_columns(factor, c, cosine, sine):
+    """Columns c, c + 1 of J ← (cos·J_c + sin·J_c+1, cos·J_c+1 − sin·J_c)."""
+    for k in range(factor.shape[0]):
+        first, second = factor[k, c], factor[k, c + 1]
+        factor[k, c], factor[k, c + 1] = cosine * first + sine * second, cosine * second - sine * first
+
+
+@numba.njit(cache=True)
+def _certainly_infeasible(rows, norms, bounds, lower, upper, rate, multipliers):
+    """Σ multipliersᵢ·(row i) fails everywhere in the box widened by twice the residual tolerance, by more than the
+    tolerance per row: no answer that the checks would accept exists."""
+    size = lower.size
+    tolerance = RESIDUAL_TOLERANCE * (1.0 + np.max(np.abs(bounds)))
+    widest = rate
+    for j in range(size):
+        for limit in (lower[j], upper[j]):
+            if math.isfinite(limit):
+                widest = max(widest, abs(limit))
+    reach = 2.0 * RESIDUAL_TOLERANCE * (1.0 + widest)
+    supremum, needed = 0.0, 0.0
+    for i in range(bounds.size):
+        supremum += multipliers[i] * norms[i] * (rate + reach)
+        needed += multipliers[i] * (bounds[i] - tolerance)
+    for j in range(size):
+        combined, magnitude = 0.0, 0.0
+        for i in range(bounds.size):
+            combined += multipliers[i] * rows[i, j]
+            magnitude += abs(multipliers[i] * rows[i, j])
+        if abs(combined) <= _CANCELLED * magnitude:  # the terms cancel (an open direction of the box needs this)
+            continue
+        if combined > 0.0:
+            supremum += combined * (upper[j] + reach)
+        elif combined < 0.0:
+            supremum += combined * (lower[j] - reach)
+    return supremum < needed
+
+
+@numba.njit(cache=True)
+def _accept(rows, norms, bounds, lower, upper, rate, y):
+    """Every row and bound holds at y to :data:`RESIDUAL_TOLERANCE`; then y's overshoots are set onto the box."""
+    size, count = lower.size, bounds.size
+    tolerance = RESIDUAL_TOLERANCE * (1.0 + np.max(np.abs(bounds)))
+    for i in range(count):
+        if not _dot(rows[i], y, size) + norms[i] * y[size + i] >= bounds[i] - tolerance:
+            return False
+    gap, largest = 0.0, 0.0
+    for j in range(size + count):
+        low, high = (lower[j], upper[j]) if j < size else (0.0, rate)
+        gap = max(gap, abs(min(max(y[j], low), high) - y[j]))
+        largest = max(largest, abs(y[j]))
+    if gap > RESIDUAL_TOLERANCE * (1.0 + largest):
+        return False
+    for j in range(size + count):
+        low, high = (lower[j], upper[j]) if j < size else (0.0, rate)
+        y[j] = min(max(y[j], low), high)
+    return True
+
+
+@numba.njit(cache=True)
+def _dot(a, b, size):
+    """Σ aⱼbⱼ over the first ``size`` entries, in order (a BLAS call costs more at these sizes)."""
+    value = 0.0
+    for j in range(size):
+        value += a[j] * b[j]
+    return value
+
+
+@numba.njit(cache=True)
+def _column_dot(matrix, c, vector):
+    """matrix[:, c]·vector."""
+    value = 0.0
+    for k in range(vector.size):
+        value += matrix[k, c] * vector[k]
+    return value
+
+
+@numba.njit(cache=True)
+def _box_minimum(row, lower, upper):
+    """min over the box of row·y (``-inf`` when the box is open in a direction the row sees)."""
+    value = 0.0
+    for j in range(row.size):
+        if row[j] > 0.0:
+            value += row[j] * lower[j]
+        elif row[j] < 0.0:
+            value += row[j] * upper[j]
+    return value
+
+
+# --- Python again --------------------------------------------------------------------------------------------------
+
+
+def _daqp(problem: np.ndarray, size: int, count: int, rate: float) -> tuple[list[float], list[float], str, list[bool]]:
+    """The packed problem through DAQP on y = [x, σ]; the answer passes the same checks as the active set's."""
+    corner = 4 * size + count * size
+    weights, reference = problem[:size], problem[size:2 * size]
+    lower, upper = problem[2 * size:3 * size], problem[3 * size:4 * size]
+    rows = problem[4 * size:corner].reshape(count, size)
+    norms, bounds = problem[corner:corner + count], problem[corner + count:corner + 2 * count]
+    total = size + count
     matrix = np.zeros((count, total))
-    matrix[:, :size] = coefficients
-    matrix.ravel()[size::total + 1] = vectors[-count:]  # the σ block is diagonal
+    matrix[:, :size] = rows
+    matrix[np.arange(count), size + np.arange(count)] = norms
     try:
-        y, _, flag, info = daqp.solve(_hessian(tuple(weights), count), vectors[:total], matrix, box.daqp_upper,
-                                      vectors[total:-count], **DAQP_SETTINGS)
+        y, _, flag, info = daqp.solve(np.diag(np.concatenate([weights, np.ones(count)])),
+                                      np.concatenate([-weights * reference, np.zeros(count)]), matrix,
+                                      np.concatenate([upper, np.full(count, rate), np.full(count, math.inf)]),
+                                      np.concatenate([lower, np.zeros(count), bounds]), **DAQP_SETTINGS)
     except Exception:  # noqa: BLE001 - a solver crash inside an episode is a failed solve, not an error
-        return _no_answer(size, count, "failed")
+        return [0.0] * size, [0.0] * count, "failed", [False] * count
     if flag == -1:
-        return _no_answer(size, count, "infeasible")
+        return [0.0] * size, [0.0] * count, "infeasible", [False] * count
+    if flag < 1 or not np.isfinite(y).all() or not _accept(rows, norms, bounds, lower, upper, rate, y):
+        return [0.0] * size, [0.0] * count, "failed", [False] * count
     values = y.tolist()
-    if flag < 1 or not math.isfinite(sum(values)):
-        return _no_answer(size, count, "failed")
-    snapped = [lo if v < lo else (hi if v > hi else v) for v, lo, hi in zip(values, box.lower, box.upper)]
-    if snapped != values and (max(map(abs, map(sub, snapped, values)))
-                              > RESIDUAL_TOLERANCE * (1.0 + max(map(abs, values)))):
-        return _no_answer(size, count, "failed")
-    tolerance = RESIDUAL_TOLERANCE * (1.0 + max(map(abs, bounds)))
-    if not all(map(ge, matrix.dot(y).tolist(), [bound - tolerance for bound in bounds])):
-        return _no_answer(size, count, "failed")
-    return snapped[:size], snapped[size:], "optimal", list(map(bool, info["lam"][total:].tolist()))
+    return values[:size], values[size:], "optimal", list(map(bool, info["lam"][total:].tolist()))
 
 
-def _no_answer(size: int, count: int, status: str) -> tuple[list[float], list[float], str, list[bool]]:
-    return [0.0] * size, [0.0] * count, status, [False] * count
-
-
-class _Box(NamedTuple):
-    """The bounds of y = [x, σ] for one layout, in the forms the DAQP stage reads."""
-
-    lower: list[float]  # [lower, 0 ×m]
-    upper: list[float]  # [upper, σ_max ×m]
-    daqp_upper: np.ndarray  # [upper, σ_max ×m, +inf ×m]: the rows have no upper bound
-    between: list[float]  # [0 ×m, lower, 0 ×m]: in the per-call vector of :func:`_daqp`, between −w·r and b
-    packer: struct.Struct  # fills that vector
-
-
-@lru_cache(maxsize=64)
-def _box(lower: tuple[float, ...], upper: tuple[float, ...], max_virtual_rate: float, count: int) -> _Box:
-    """The filter's layouts repeat every step; ``daqp_upper`` is shared, never written (DAQP only reads its input)."""
-    zeros = [0.0] * count
-    return _Box([*lower, *zeros], [*upper, *[max_virtual_rate] * count],
-                np.array([*upper, *[max_virtual_rate] * count, *[math.inf] * count]), [*zeros, *lower, *zeros],
-                _packer(2 * (len(lower) + 2 * count)))
+def _layout_size(size: int, count: int) -> int:
+    return 4 * size + count * size + 2 * count
 
 
 @lru_cache(maxsize=64)
 def _packer(count: int) -> struct.Struct:
     """Packs ``count`` floats into an array: a fraction of what converting a list with numpy costs."""
     return struct.Struct(f"{count}d")
-
-
-@lru_cache(maxsize=64)
-def _hessian(weights: tuple[float, ...], count: int) -> np.ndarray:
-    """diag(weights, 1 ×count), shared like :func:`_box`'s ``daqp_upper`` (DAQP takes only writable arrays)."""
-    return np.diag(np.concatenate([weights, np.ones(count)]))
-
-
-def _box_minimum(row: Sequence[float], lower: Sequence[float], upper: Sequence[float]) -> float:
-    """min over the box of row·y (``-inf`` when the box is open in a direction the row sees)."""
-    value = sum(map(min, map(mul, row, lower), map(mul, row, upper)))
-    if value == value:
-        return value
-    return sum(a * (lo if a > 0.0 else hi) for a, lo, hi in zip(row, lower, upper) if a != 0.0)  # 0·inf gave NaN
 
 
 def _bound_array(name: str, value: object, size: int) -> np.ndarray:
