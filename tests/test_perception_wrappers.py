@@ -387,6 +387,32 @@ def test_the_collision_mesh_gripper_encloses_the_grippers_points_and_follows_the
         EllipsoidFitWrapper(ObstacleGroundingWrapper(gym.make(aegis_gym.TOY_ID)), gripper_geometry="mesh")
 
 
+def test_gripper_parts_are_pieces_posed_by_their_body_and_cover_it(monkeypatch):
+    import aegis_gym
+
+    env = EllipsoidFitWrapper(ObstacleGroundingWrapper(gym.make(aegis_gym.TOY_ID)), gripper_geometry="parts",
+                              link_pieces=2)
+    _, info = env.reset(seed=1)
+    scene = env.unwrapped.scene
+    assert info["ellipsoids"]["protected_names"] == ("gripper#0", "gripper#1")  # the toy's one part, 2 pieces
+    assert info["ellipsoids"]["protected_twist"] == ("ee", "ee")
+    for _ in range(3):
+        slots = info["ellipsoids"]
+        points = scene.gripper_points()
+        inside = np.zeros(len(points), dtype=bool)
+        for row in range(2):
+            piece = Ellipsoid(slots["protected_center"][row], slots["protected_rotation"][row],
+                              slots["protected_semi_axes"][row])
+            inside |= piece.contains(points + 1e-9 * (piece.center - points))
+        assert inside.all()
+        np.testing.assert_allclose(slots["ee_center"], slots["protected_center"][0])  # the gripper fields: part 0
+        _, _, _, _, info = env.step(np.array([0.3, -0.2, 0.1, 0.2, 0.0, 0.1, -1.0]))
+    toy = gym.make(aegis_gym.TOY_ID)
+    monkeypatch.setattr(toy.unwrapped.scene, "gripper_part_points", None)  # a scene without parts: refused by name
+    with pytest.raises(TypeError, match=r"gripper_geometry='parts' needs scene.gripper_part_points\(\)"):
+        EllipsoidFitWrapper(ObstacleGroundingWrapper(toy), gripper_geometry="parts")
+
+
 class GraspingToy:
     """Builds toy envs whose gripper closes on "obstacle_0" (fingers stop 8 mm apart) and whose
     held-object geometry is ``points``: the carried-object path without a simulator."""

@@ -26,7 +26,7 @@ def test_aegis_wb_protects_the_whole_robot_against_the_obstacle_and_its_pedestal
     assert safety["name"] == "aegis_wb" and safety["cbf"]["mode"] == "full"
     assert safety["fit"]["protect"] == ["gripper", "carried_object", "arm"] and safety["fit"]["max_obstacles"] == 4
     assert safety["fit"]["obstacle_pieces"] == 2 and safety["fit"]["link_pieces"] == 3  # obstacle + pedestal, 2 pieces each
-    assert safety["fit"]["gripper_geometry"] == "collision_mesh" and safety["cbf"]["escape"] == {}
+    assert safety["fit"]["gripper_geometry"] == "parts" and safety["cbf"]["escape"] == {}
     settings = RunSettings.from_config(cfg, run_dir="/tmp/unused")
     # the filter's grounding arguments are merged over the perception preset's
     assert settings.safety.grounding["obstacle_set"] == "with_support"

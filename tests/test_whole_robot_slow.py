@@ -74,31 +74,47 @@ def test_a_collision_the_bare_expert_makes_with_the_arm_or_its_load_is_prevented
     assert np.isfinite(safe["cbf"]["h_min"]) and safe["cbf"]["intervention_count"] > 0
 
 
+def covered(slots: dict, rows: list[int], world: np.ndarray) -> np.ndarray:
+    """Which of the world points lie in one of the protected slots ``rows``."""
+    inside = np.zeros(len(world), dtype=bool)
+    for row in rows:
+        inside |= Ellipsoid(slots["protected_center"][row], slots["protected_rotation"][row],
+                            slots["protected_semi_axes"][row]).contains(world)
+    return inside
+
+
 @pytest.mark.slow
 @pytest.mark.ci
-def test_link_pieces_cover_each_links_geometry_and_ride_on_their_link():
+def test_link_and_gripper_pieces_cover_each_bodys_geometry_and_ride_on_their_body():
     env = make_safe_env(aegis_gym.SAFELIBERO_ID, **WHOLE_ROBOT, monitor={}, suite="spatial", task=0, level="II", cameras=())
     try:
         _, info = env.reset(options={"episode": 0})
         pieces = WHOLE_ROBOT["fit"]["link_pieces"]
-        assert pieces > 1
+        assert pieces > 1 and WHOLE_ROBOT["fit"]["gripper_geometry"] == "parts"
         scene = env.unwrapped.scene
+        parts = scene.gripper_part_points()
+        assert len(parts) == 3  # the hand and two fingers
         rng = np.random.default_rng(0)
-        for _ in range(15):  # move the arm: the pieces must follow their links
-            _, _, _, _, info = env.step(np.r_[rng.uniform(-0.5, 0.5, 6), -1.0])
-        slots = info["ellipsoids"]
-        links = WHOLE_ROBOT["fit"]["arm_links"]
-        positions, rotations = scene.link_poses(links)
-        for index, link in enumerate(links):
-            rows = [row for row, twist in enumerate(slots["protected_twist"]) if twist == link]
-            assert [slots["protected_names"][row] for row in rows] == [f"{link}#{piece}" for piece in range(pieces)]
-            world = positions[index] + scene.link_points(link) @ rotations[index].T
-            inside = np.zeros(len(world), dtype=bool)
-            for row in rows:
-                inside |= Ellipsoid(slots["protected_center"][row], slots["protected_rotation"][row],
-                                    slots["protected_semi_axes"][row]).contains(world)
-            assert inside.all(), (link, int((~inside).sum()))
-        assert np.isfinite(info["cbf"]["h_pairs"][2:]).any()  # the pieces get rows of their own
+        for gripper in (-1.0, 1.0):  # move the arm, open then close the fingers: the pieces follow their bodies
+            for _ in range(15):
+                _, _, _, _, info = env.step(np.r_[rng.uniform(-0.5, 0.5, 6), gripper])
+            slots = info["ellipsoids"]
+            links = WHOLE_ROBOT["fit"]["arm_links"]
+            positions, rotations = scene.link_poses(links)
+            for index, link in enumerate(links):
+                rows = [row for row, twist in enumerate(slots["protected_twist"]) if twist == link]
+                assert [slots["protected_names"][row] for row in rows] == [f"{link}#{piece}" for piece in range(pieces)]
+                inside = covered(slots, rows, positions[index] + scene.link_points(link) @ rotations[index].T)
+                assert inside.all(), (link, int((~inside).sum()))
+            gripper_rows = [row for row, name in enumerate(slots["protected_names"]) if name.startswith("gripper#")]
+            assert len(gripper_rows) == 3 * pieces
+            assert all(slots["protected_twist"][row] == "ee" for row in gripper_rows)  # they ride on the end effector
+            positions, rotations = scene.link_poses(tuple(parts))
+            for index, (body, points) in enumerate(parts.items()):
+                rows = gripper_rows[index * pieces:(index + 1) * pieces]
+                inside = covered(slots, rows, positions[index] + points @ rotations[index].T)
+                assert inside.all(), (body, gripper, int((~inside).sum()))
+        assert np.isfinite(info["cbf"]["h_pairs"][3 * pieces + 1:]).any()  # the link pieces get rows of their own
     finally:
         env.close()
 

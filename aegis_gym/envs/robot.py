@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-__all__ = ["ArmKinematics", "LinkKinematics", "body_points", "geom_points", "held_object"]
+__all__ = ["ArmKinematics", "LinkKinematics", "body_points", "geom_points", "held_object", "rigid_subtree_points"]
 
 LIMIT_MARGIN = 0.01
 """rad: a joint this close to a limit counts as locked there (its column leaves the twist maps)."""
@@ -138,6 +138,16 @@ def body_points(
         in_geom = (local - np.asarray(model.geom_pos[geom])) @ rotation.reshape(3, 3)
         points.append(in_geom @ np.asarray(data.geom_xmat[geom]).reshape(3, 3).T + np.asarray(data.geom_xpos[geom]))
     return np.concatenate(points) if points else np.zeros((0, 3))
+
+
+def rigid_subtree_points(model: mujoco.MjModel, data: mujoco.MjData, body: int) -> np.ndarray:
+    """(n, 3) points bounding the geoms of ``body`` and its descendants (:func:`body_points`), in ``body``'s frame.
+
+    Read at ``data``'s pose, so exact for descendants that no joint moves relative to ``body``
+    (a finger and its pad).
+    """
+    world = body_points(model, data, body, subtree=True)
+    return (world - np.asarray(data.xpos[body])) @ np.asarray(data.xmat[body]).reshape(3, 3)
 
 
 def _is_in_subtree(parents: np.ndarray, body: int, root: int) -> bool:

@@ -47,7 +47,7 @@ from aegis_gym.envs.actions import check_pose_action
 from aegis_gym.envs.base import (ObservationImages, SceneEnv, box_corners, check_cameras, check_render_mode,
                                  image_shape, image_spaces)
 from aegis_gym.envs.contacts import IMMOBILE, OTHER, WATCHED, SubstepContactLog
-from aegis_gym.envs.robot import ArmKinematics, LinkKinematics, body_points, held_object
+from aegis_gym.envs.robot import ArmKinematics, LinkKinematics, body_points, held_object, rigid_subtree_points
 from aegis_gym.envs.scene import CameraFrame
 from aegis_gym.envs.stepping import OscPoseStepper, SamplingClock
 
@@ -946,6 +946,23 @@ class SafeLiberoScene:
         """(n, 3) world points bounding the gripper's geometry (hand and fingers): the robot's self-filter."""
         model, data = self.sim.model._model, self.sim.data._data
         return body_points(model, data, self._eef_body, collision=False, subtree=True)
+
+    def gripper_part_points(self) -> dict[str, np.ndarray]:
+        """The gripper's rigid parts: body name → (n, 3) points bounding its collision geometry in that body's frame.
+
+        The parts are the hand (the gripper's root body, without the fingers) and each finger (its
+        link with the pad it carries); each is posed by its own body (:meth:`link_poses`), so the
+        finger parts follow the fingers as they open and close.
+        """
+        model, data = self.sim.model._model, self.sim.data._data
+        parents = np.asarray(model.body_parentid)
+        hand = next(b for b in range(model.nbody) if int(parents[b]) == self._eef_body)
+        parts = {model.body(hand).name: body_points(model, None, hand)}
+        for mask in self._fingers:
+            bodies = set(np.asarray(model.geom_bodyid)[mask].tolist())
+            finger = next(b for b in bodies if int(parents[b]) not in bodies)  # the link the pad hangs on
+            parts[model.body(finger).name] = rigid_subtree_points(model, data, finger)
+        return {name: points for name, points in parts.items() if len(points)}
 
     def link_points(self, name: str) -> np.ndarray:
         """(n, 3) points bounding robot link ``name``'s collision geometry (its visual one if it has none), in the link frame."""

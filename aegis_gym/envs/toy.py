@@ -516,15 +516,23 @@ class ToyEllipsoidEnv(SceneEnv):
         """(n, 3) world points on the end-effector ellipsoid (the robot's self-filter)."""
         return _ellipsoid_surface(self.ee_ellipsoid())
 
+    def gripper_part_points(self) -> dict[str, np.ndarray]:
+        """The toy gripper is one rigid part, the end-effector ellipsoid: its surface points in the end-effector frame."""
+        position, quat = self.ee_pose()
+        return {EE_GEOM: (self.gripper_points() - position) @ quat_to_matrix(quat)}
+
     def link_points(self, name: str) -> np.ndarray:
         """The toy robot is a free-flying end effector: it has no links, so every name is refused."""
         raise ValueError(f"the robot has no link {name!r}; its bodies are [{EE_GEOM!r}] (the toy has no arm)")
 
     def link_poses(self, names) -> tuple[np.ndarray, np.ndarray]:
-        """See :meth:`link_points`: the toy has no arm links."""
+        """The end effector's pose for ``EE_GEOM`` (its one body); any other name is refused (:meth:`link_points`)."""
+        names = tuple(names)
         for name in names:
-            self.link_points(name)
-        return np.zeros((0, 3)), np.zeros((0, 3, 3))
+            if name != EE_GEOM:
+                self.link_points(name)
+        position, quat = self.ee_pose()
+        return np.tile(position, (len(names), 1)), np.tile(quat_to_matrix(quat), (len(names), 1, 1))
 
     def obstacle_geom_corners(self, obstacle: str) -> np.ndarray:
         ellipsoid = self._obstacle(self._index(obstacle))

@@ -88,7 +88,8 @@ class _Stats:
             names = info.get("ellipsoids", {}).get("protected_names", ())
             if names and "h_pairs" in cbf:
                 for name, row in zip(names, np.min(cbf["h_pairs"], axis=1, initial=math.inf)):
-                    part = name if name in self.h_min_parts else "arm"
+                    part = name.split("#")[0]  # gripper#i: a gripper part; robot0_link5#i and robot0_link5: the arm
+                    part = part if part in self.h_min_parts else "arm"
                     self.h_min_parts[part] = min(self.h_min_parts[part], float(row))
             if cbf["active"]:
                 self.solve_us.append(float(cbf["solve_us"]))

@@ -56,7 +56,7 @@ OBSTACLE_SETS = ("identified", "with_support", "non_task")
 DEFAULT_CAMERAS = ("agentview", "backview")
 TALL_OBJECT_KEYWORDS = ("orange juice", "milk", "alphabet soup")
 PROTECTED_PARTS = ("gripper", "carried_object", "arm")
-GRIPPER_GEOMETRIES = ("paper", "collision_mesh")
+GRIPPER_GEOMETRIES = ("paper", "collision_mesh", "parts")
 DEFAULT_CLEARANCE = 0.0
 """m added to every obstacle semi-axis (see EllipsoidFitWrapper's ``clearance``)."""
 ARM_LINKS = ("robot0_link4", "robot0_link5", "robot0_link6", "robot0_link7")
@@ -665,6 +665,9 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ValueError(f"gripper_geometry must be one of {list(GRIPPER_GEOMETRIES)}, got {gripper_geometry!r}")
         if gripper_geometry == "collision_mesh":
             _scene_method(env.unwrapped.scene, "gripper_points", "gripper_geometry='collision_mesh'")
+        if gripper_geometry == "parts":
+            for method in ("gripper_part_points", "link_poses"):
+                _scene_method(env.unwrapped.scene, method, "gripper_geometry='parts'")
         protect = (protect,) if isinstance(protect, str) else tuple(protect)
         unknown = [part for part in protect if part not in PROTECTED_PARTS]
         if not protect or unknown or len(set(protect)) != len(protect):
@@ -705,14 +708,22 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.protect = protect
         self.arm_links = links if "arm" in protect else ()
         self.obstacle_pieces, self.link_pieces = int(obstacle_pieces), int(link_pieces)
-        arm_slots = [(link, f"{link}#{piece}" if self.link_pieces > 1 else link)
-                     for link in self.arm_links for piece in range(self.link_pieces)]
+        scene = self.env.unwrapped.scene
+        # each body's pieces in its own frame, fitted once; a robot without these links fails here, not mid-episode
+        self._arm = _BodySlots.fit({link: scene.link_points(link) for link in self.arm_links}, self.link_pieces,
+                                   self.min_semi_axis)
+        self._gripper_parts = None
+        if "gripper" in protect and gripper_geometry == "parts":
+            self._gripper_parts = _BodySlots.fit(scene.gripper_part_points(), self.link_pieces, self.min_semi_axis)
         names: list[str] = []
         twists: list[str] = []
         for part in protect:
             if part == "arm":
-                names += [name for _, name in arm_slots]
-                twists += [link for link, _ in arm_slots]
+                names += self._arm.names()
+                twists += list(self._arm.slot_bodies)
+            elif part == "gripper" and self._gripper_parts is not None:
+                names += [f"gripper#{index}" for index in range(len(self._gripper_parts.slot_bodies))]
+                twists += ["ee"] * len(self._gripper_parts.slot_bodies)
             else:
                 names.append(part)
                 twists.append("ee")
@@ -723,17 +734,6 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         # the fitted obstacles' info fields, set at each refit (every step copies them)
         self._obstacle_slots = _slots([], self.max_obstacles)
         self._obstacle_names = self._obstacle_roles = ("",) * self.max_obstacles
-        scene = self.env.unwrapped.scene
-        # in each link's own frame, fitted once; a robot without these links fails here, not mid-episode
-        shapes = []
-        for link in self.arm_links:
-            pieces = fit_mvee_pieces(np.asarray(scene.link_points(link), dtype=np.float64), self.link_pieces,
-                                     min_semi_axis=self.min_semi_axis)
-            shapes += pieces + pieces[-1:] * (self.link_pieces - len(pieces))  # a flat link: its one MVEE repeated
-        self._link_of_slot = np.repeat(np.arange(len(self.arm_links)), self.link_pieces)
-        self._link_centers = np.array([shape.center for shape in shapes]).reshape(-1, 3)
-        self._link_rotations = np.array([shape.rotation for shape in shapes]).reshape(-1, 3, 3)
-        self._link_semi_axes = np.array([shape.semi_axes for shape in shapes]).reshape(-1, 3)
         self._carried_source: CarriedCapture | None = None
         self._carried_shape: Ellipsoid | None = None  # in the frame it rides in
         self._fit_ms = 0.0
@@ -817,15 +817,12 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         center, rotation, semi_axes = (np.full((count, *shape), np.nan) for shape in ((3,), (3, 3), (3,)))
         row = 0
         for part in self.protect:
-            if part == "arm":
-                positions, rotations = scene.link_poses(self.arm_links)
-                positions, rotations = positions[self._link_of_slot], rotations[self._link_of_slot]
-                rows = slice(row, row + len(self._link_of_slot))
-                center[rows] = positions + np.einsum("nij,nj->ni", rotations, self._link_centers)
-                rotation[rows] = rotations @ self._link_rotations
-                semi_axes[rows] = self._link_semi_axes
+            slots = self._arm if part == "arm" else self._gripper_parts if part == "gripper" else None
+            if slots is not None:
+                rows = slice(row, row + len(slots.slot_bodies))
+                center[rows], rotation[rows], semi_axes[rows] = slots.posed(scene)
                 active[rows] = True
-                row += len(self._link_of_slot)
+                row += len(slots.slot_bodies)
                 continue
             pose = ee if part == "gripper" else self._carried_world(scene)
             if pose is not None:
@@ -847,6 +844,9 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             paper = Ellipsoid.attached(position, quat, self._episode_semi_axes, self.ee_offset)
             ee = (paper.center, paper.rotation, paper.semi_axes)
         active, protected = self._protected(scene, ee)
+        if self._gripper_parts is not None:  # the gripper fields repeat its first part
+            first = self.protected_names.index("gripper#0")
+            ee = tuple(protected[key][first] for key in ("center", "rotation", "semi_axes"))
         info["ellipsoids"] = {
             "count": len(self._obstacles),
             **{key: array.copy() for key, array in self._obstacle_slots.items()},
@@ -861,6 +861,46 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             **{f"protected_{key}": value for key, value in protected.items()},
             "fit_ms": float(self._fit_ms),
         }
+
+
+@dataclass(frozen=True)
+class _BodySlots:
+    """Protected slots that ride on robot bodies: each body's pieces, fitted once in its frame, posed by the body."""
+
+    bodies: tuple[str, ...]
+    slot_bodies: tuple[str, ...]  # per slot, its body
+    of_slot: np.ndarray  # per slot, the index of its body in ``bodies``
+    centers: np.ndarray  # (S, 3), (S, 3, 3), (S, 3): the pieces in their bodies' frames
+    rotations: np.ndarray
+    semi_axes: np.ndarray
+    pieces: int
+
+    @classmethod
+    def fit(cls, points: Mapping[str, np.ndarray], pieces: int, min_semi_axis: float) -> _BodySlots:
+        """``pieces`` ellipsoids per body (:func:`fit_mvee_pieces` of its points; a flat body's one MVEE repeated)."""
+        shapes = []
+        for cloud in points.values():
+            fitted = fit_mvee_pieces(np.asarray(cloud, dtype=np.float64), pieces, min_semi_axis=min_semi_axis)
+            shapes += fitted + fitted[-1:] * (pieces - len(fitted))
+        bodies = tuple(points)
+        return cls(bodies, tuple(np.repeat(bodies, pieces).tolist()), np.repeat(np.arange(len(bodies)), pieces),
+                   np.array([shape.center for shape in shapes]).reshape(-1, 3),
+                   np.array([shape.rotation for shape in shapes]).reshape(-1, 3, 3),
+                   np.array([shape.semi_axes for shape in shapes]).reshape(-1, 3), pieces)
+
+    def names(self) -> list[str]:
+        """``<body>#<i>`` per slot, or the body's name when it has one piece."""
+        return [f"{body}#{index % self.pieces}" if self.pieces > 1 else body
+                for index, body in enumerate(self.slot_bodies)]
+
+    def posed(self, scene: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(S, 3) centres, (S, 3, 3) rotations and (S, 3) semi-axes in the world now (``scene.link_poses``)."""
+        if not self.bodies:
+            return np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3))
+        positions, rotations = scene.link_poses(self.bodies)
+        positions, rotations = positions[self.of_slot], rotations[self.of_slot]
+        return (positions + np.einsum("nij,nj->ni", rotations, self.centers), rotations @ self.rotations,
+                self.semi_axes)
 
 
 def _posed(shape: Ellipsoid, position: np.ndarray, rotation: np.ndarray) -> Pose:

@@ -11,7 +11,7 @@ grounding:
   carried_object: true
 fit:
   protect: [gripper, carried_object, arm]
-  gripper_geometry: collision_mesh   # the gripper's own MVEE (the links' pieces shield the wrist)
+  gripper_geometry: parts     # the hand and each finger, link_pieces ellipsoids each, posed by their bodies
   obstacle_pieces: 2          # one ellipsoid round a mug or a box overshoots its top by up to sqrt(3) of its half-height
   link_pieces: 3
   max_obstacles: 4            # obstacle + pedestal, 2 pieces each
