@@ -630,7 +630,7 @@ class EllipsoidCBF:
             if status == "optimal":
                 applied = x[free] if scaled else scale
                 return (self._action(x, rotation, applied, nominal), sigmas, active,
-                        _Outcome(scaled or solver != "none", True, used, "none", applied, clipped, solver))
+                        _new(_Outcome, (scaled or solver != "none", True, used, "none", applied, clipped, solver)))
         reason = "infeasible" if status == "infeasible" else "solver"
         # Fallback, by its definition: the smallest worst violation s* (an LP), then the QP with every row
         # relaxed by s* (the closest action among the least violating ones), on the last stage's problem.

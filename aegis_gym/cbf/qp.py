@@ -258,9 +258,11 @@ def _answer(status: int, out: np.ndarray, problem: np.ndarray, size: int, count:
         x, sigma, text, active = _daqp(problem, size, count, rate)
         return x, sigma, text, count, "daqp", active
     values = out.tolist()
+    solver, used = SOLVERS[int(values[-2])], int(values[-1])
+    if status != _OPTIMAL:
+        return [0.0] * size, [0.0] * count, _STATUSES[status], used, solver, [False] * count
     total = size + count
-    return (values[:size], values[size:total], _STATUSES[status], int(values[-1]), SOLVERS[int(values[-2])],
-            list(map(bool, values[total:total + count])))
+    return values[:size], values[size:total], "optimal", used, solver, list(map(bool, values[total:-2]))
 
 
 def least_violation(
@@ -382,19 +384,18 @@ def _solve_layout(problem, size, count, rate, out):
     if failing == 1:  # the others may all hold in the whole box: then they cannot bind
         alone = True
         for i in range(count):
-            if i != index and not _box_minimum(rows[i], lower, upper) >= bounds[i]:
+            if i != index and not -_box_supremum(rows[i], lower, upper, 0.0, -1.0) >= bounds[i]:
                 alone = False
                 break
         if alone:
             out[-2], out[-1] = _CLOSED_FORM, 1
             return _row_alone(index, weights, reference, lower, upper, rows, norms, bounds, rate, y, active)
     out[-2], out[-1] = _ACTIVE_SET, count
-    multipliers = np.zeros(count)
-    for i in range(count):
-        multipliers[i] = 1.0
-        if _certainly_infeasible(rows, norms, bounds, lower, upper, rate, multipliers):
+    tolerance, reach = _widening(bounds, lower, upper, rate)
+    for i in range(count):  # a row that fails everywhere
+        if norms[i] * (rate + reach) + _box_supremum(rows[i], lower, upper, reach, 1.0) < bounds[i] - tolerance:
             return _INFEASIBLE
-        multipliers[i] = 0.0
+    multipliers = np.zeros(count)
     status = _active_set(weights, reference, lower, upper, rows, norms, bounds, rate, y, active, multipliers)
     if status == _INFEASIBLE:
         return _INFEASIBLE if _certainly_infeasible(rows, norms, bounds, lower, upper, rate, multipliers) else _UNDECIDED
@@ -433,7 +434,7 @@ def _one_row(row, weights, reference, lower, upper, bound, y):
         value += row[j] * y[j]
     if value >= bound:
         return 0.0
-    if -_box_minimum(-row, lower, upper) < bound:
+    if _box_supremum(row, lower, upper, 0.0, 1.0) < bound:
         return math.nan
     # Coordinate j moves (slope aⱼ²/wⱼ) for λ between the two values at which it meets a bound.
     at, change = np.empty(2 * size), np.empty(2 * size)
@@ -474,7 +475,8 @@ def _active_set(weights, reference, lower, upper, rows, norms, bounds, rate, y, 
     """The dual active-set method of the module docstring on y = [x, σ].
 
     Constraints, each n·u ≥ offset with a unit normal n in the scaled variables u: rows 0..m−1,
-    then the lower bounds of y, then its upper bounds (normal −eⱼ). Keeps u = Σ multipliers·normals
+    then the lower bounds of y, then its upper bounds (normal −eⱼ). Row i's normal is
+    [cᵢ/√w, tᵢ at σᵢ]/length, stored as its x part and its σ entry. Keeps u = Σ multipliers·normals
     (the stationarity of ½‖u‖²) and the factorisation [normals of the members] = J[:, :q]·R, J
     orthogonal and R upper triangular.
 
@@ -484,42 +486,53 @@ def _active_set(weights, reference, lower, upper, rows, norms, bounds, rate, y, 
     size, count = weights.size, bounds.size
     total = size + count
     constraints = count + 2 * total
-    scale, origin = np.ones(total), np.zeros(total)
-    low, high = np.zeros(total), np.full(total, rate)
-    for j in range(size):
-        scale[j], origin[j], low[j], high[j] = math.sqrt(weights[j]), reference[j], lower[j], upper[j]
-    normals, lengths, offsets = np.zeros((count, total)), np.zeros(count), np.empty(constraints)
+    # one allocation per type: scale (√h), u, d, step, direction | offsets | multipliers | lengths, σ entries | x parts,
+    # J, R
+    floats = np.zeros(5 * total + constraints + total + 1 + 2 * count + count * size + 2 * total * total)
+    scale, u, d = floats[:total], floats[total:2 * total], floats[2 * total:3 * total]
+    step, direction = floats[3 * total:4 * total], floats[4 * total:5 * total]
+    corner = 5 * total + constraints
+    offsets = floats[5 * total:corner]
+    multipliers = floats[corner:corner + total + 1]
+    corner += total + 1
+    lengths, sigma_entries = floats[corner:corner + count], floats[corner + count:corner + 2 * count]
+    corner += 2 * count
+    normals = floats[corner:corner + count * size].reshape((count, size))
+    corner += count * size
+    factor = floats[corner:corner + total * total].reshape((total, total))
+    triangle = floats[corner + total * total:].reshape((total, total))
+    integers = np.zeros(total + constraints, np.int64)
+    members, member = integers[:total], integers[total:]  # member[k] = 1: constraint k is a member
+    for j in range(total):
+        scale[j] = math.sqrt(weights[j]) if j < size else 1.0
+        factor[j, j] = 1.0
     for i in range(count):
         offset, length = bounds[i], norms[i] * norms[i]
         for j in range(size):
             normals[i, j] = rows[i, j] / scale[j]
             length += normals[i, j] * normals[i, j]
             offset -= rows[i, j] * reference[j]
-        normals[i, size + i] = norms[i]
         length = math.sqrt(length)
         lengths[i] = length
         if length > 0.0:
-            normals[i] /= length
+            for j in range(size):
+                normals[i, j] /= length
+            sigma_entries[i] = norms[i] / length
             offsets[i] = offset / length
         else:  # 0 ≥ b: never added; the checks decide
             offsets[i] = -math.inf
     for j in range(total):
-        offsets[count + j] = scale[j] * (low[j] - origin[j])
-        offsets[count + total + j] = -scale[j] * (high[j] - origin[j])
-    u = np.zeros(total)
-    factor, triangle = np.eye(total), np.zeros((total, total))
-    members, multipliers = np.empty(total, np.int64), np.zeros(total + 1)
-    member = np.zeros(constraints, np.bool_)
-    d, step, direction = np.empty(total), np.empty(total), np.empty(total)
+        low, high, origin = (lower[j], upper[j], reference[j]) if j < size else (0.0, rate, 0.0)
+        offsets[count + j] = scale[j] * (low - origin)
+        offsets[count + total + j] = -scale[j] * (high - origin)
     q, steps = 0, 0
     while True:
         added, worst = -1, 0.0
         for k in range(constraints):
-            if member[k]:
-                continue
-            slack = _slack(k, count, total, normals, offsets, u)
-            if slack < -_VIOLATION_TOLERANCE * (1.0 + abs(offsets[k])) and slack < worst:
-                added, worst = k, slack
+            if not member[k]:
+                slack = _slack(k, size, count, normals, sigma_entries, offsets, u)
+                if slack < -_VIOLATION_TOLERANCE * (1.0 + abs(offsets[k])) and slack < worst:
+                    added, worst = k, slack
         if added < 0:
             break
         multipliers[q] = 0.0
@@ -529,10 +542,14 @@ def _active_set(weights, reference, lower, upper, rows, norms, bounds, rate, y, 
                 return _UNDECIDED
             if added < count:
                 for c in range(total):
-                    d[c] = _column_dot(factor, c, normals[added])
+                    value = factor[size + added, c] * sigma_entries[added]
+                    for k in range(size):
+                        value += factor[k, c] * normals[added, k]
+                    d[c] = value
             else:
-                sign = 1.0 if added < count + total else -1.0
-                d[:] = sign * factor[(added - count) % total]
+                sign, j = (1.0, added - count) if added < count + total else (-1.0, added - count - total)
+                for c in range(total):
+                    d[c] = sign * factor[j, c]
             beyond = 0.0  # ‖d[q:]‖²: the new normal's part outside the members' span
             for c in range(q, total):
                 beyond += d[c] * d[c]
@@ -550,59 +567,73 @@ def _active_set(weights, reference, lower, upper, rows, norms, bounds, rate, y, 
             for row in range(q):
                 if direction[row] > 0.0 and multipliers[row] / direction[row] < partial:
                     partial, leaving = multipliers[row] / direction[row], row
-            full = -_slack(added, count, total, normals, offsets, u) / beyond if beyond > _DEPENDENCE else math.inf
+            full = math.inf
+            if beyond > _DEPENDENCE:
+                full = -_slack(added, size, count, normals, sigma_entries, offsets, u) / beyond
             if full == math.inf and partial == math.inf:  # added = Σ direction·members with direction ≤ 0
-                certificate[:] = 0.0
-                if added < count:
-                    certificate[added] = 1.0 / lengths[added]
-                for row in range(q):
-                    if members[row] < count:
-                        certificate[members[row]] -= direction[row] / lengths[members[row]]
+                for i in range(count):
+                    share = (1.0 if i == added else 0.0) - _member_direction(i, members, direction, q)
+                    certificate[i] = share / lengths[i] if share != 0.0 else 0.0
                 return _INFEASIBLE
             length = min(full, partial)
             if full < math.inf:
-                u += length * step
-            multipliers[:q] -= length * direction[:q]
+                for k in range(total):
+                    u[k] += length * step[k]
+            for row in range(q):
+                multipliers[row] -= length * direction[row]
             multipliers[q] += length
             if full <= partial:
                 _add(d, factor, triangle, q)
-                members[q], member[added] = added, True
+                members[q], member[added] = added, 1
                 q += 1
                 break
-            member[members[leaving]] = False
+            member[members[leaving]] = 0
             _remove(leaving, factor, triangle, members, multipliers, q)
             q -= 1
     for j in range(total):
-        y[j] = origin[j] + u[j] / scale[j]
+        y[j] = (reference[j] if j < size else 0.0) + u[j] / scale[j]
     for row in range(q):
         if members[row] < count and multipliers[row] > 0.0:
             active[members[row]] = 1.0
     return _OPTIMAL
 
 
-@numba.njit(cache=True)
-def _slack(k, count, total, normals, offsets, u):
+@numba.njit(cache=True, inline="always")
+def _slack(k, size, count, normals, sigma_entries, offsets, u):
     """n·u − offset of constraint ``k`` (see :func:`_active_set`)."""
     if k < count:
-        return _dot(normals[k], u, u.size) - offsets[k]
+        value = sigma_entries[k] * u[size + k] - offsets[k]
+        for j in range(size):
+            value += normals[k, j] * u[j]
+        return value
+    total = size + count
     if k < count + total:
         return u[k - count] - offsets[k]
     return -u[k - count - total] - offsets[k]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
+def _member_direction(constraint, members, direction, q):
+    """direction's entry for ``constraint`` (0 when it is not a member)."""
+    for row in range(q):
+        if members[row] == constraint:
+            return direction[row]
+    return 0.0
+
+
+@numba.njit(cache=True, inline="always")
 def _add(d, factor, triangle, q):
     """A new member with d = Jᵀn: rotate J's columns q.. so that d[q + 1:] = 0, then R's column q is d[:q + 1]."""
     total = d.size
     for c in range(total - 1, q, -1):
         if d[c] != 0.0:
-            cosine, sine = _givens(d[c - 1], d[c])
-            d[c - 1], d[c] = math.hypot(d[c - 1], d[c]), 0.0
-            _rotate_columns(factor, c - 1, cosine, sine)
+            norm = math.sqrt(d[c - 1] * d[c - 1] + d[c] * d[c])  # no overflow: J is orthogonal, n unit
+            _rotate_columns(factor, c - 1, d[c - 1] / norm, d[c] / norm)
+            d[c - 1], d[c] = norm, 0.0
     triangle[:q + 1, q] = d[:q + 1]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _remove(leaving, factor, triangle, members, multipliers, q):
     """Member ``leaving`` out: its column of R goes, rotations bring R back to triangular (J along)."""
     for c in range(leaving, q - 1):
@@ -619,14 +650,14 @@ def _remove(leaving, factor, triangle, members, multipliers, q):
             _rotate_columns(factor, c, cosine, sine)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _givens(first, second):
     """(cos, sin) of the rotation taking (first, second) to (‖·‖, 0)."""
-    norm = math.hypot(first, second)
+    norm = math.sqrt(first * first + second * second)
     return first / norm, second / norm
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _rotate_columns(factor, c, cosine, sine):
     """Columns c, c + 1 of J ← (cos·J_c + sin·J_c+1, cos·J_c+1 − sin·J_c)."""
     for k in range(factor.shape[0]):
@@ -636,39 +667,44 @@ def _rotate_columns(factor, c, cosine, sine):
 
 @numba.njit(cache=True)
 def _certainly_infeasible(rows, norms, bounds, lower, upper, rate, multipliers):
-    """Σ multipliersᵢ·(row i) fails everywhere in the box widened by twice the residual tolerance, by more than the
-    tolerance per row: no answer that the checks would accept exists."""
-    size = lower.size
-    tolerance = RESIDUAL_TOLERANCE * (1.0 + np.max(np.abs(bounds)))
-    widest = rate
-    for j in range(size):
-        for limit in (lower[j], upper[j]):
-            if math.isfinite(limit):
-                widest = max(widest, abs(limit))
-    reach = 2.0 * RESIDUAL_TOLERANCE * (1.0 + widest)
+    """Σ multipliersᵢ·(row i) fails everywhere in the widened box (:func:`_widening`) by more than the tolerance per
+    row: no answer that the checks would accept exists."""
+    tolerance, reach = _widening(bounds, lower, upper, rate)
+    combined = np.zeros(lower.size)
     supremum, needed = 0.0, 0.0
     for i in range(bounds.size):
-        supremum += multipliers[i] * norms[i] * (rate + reach)
-        needed += multipliers[i] * (bounds[i] - tolerance)
-    for j in range(size):
-        combined, magnitude = 0.0, 0.0
+        if multipliers[i] != 0.0:
+            supremum += multipliers[i] * norms[i] * (rate + reach)
+            needed += multipliers[i] * (bounds[i] - tolerance)
+    for j in range(lower.size):
+        magnitude = 0.0
         for i in range(bounds.size):
-            combined += multipliers[i] * rows[i, j]
+            combined[j] += multipliers[i] * rows[i, j]
             magnitude += abs(multipliers[i] * rows[i, j])
-        if abs(combined) <= _CANCELLED * magnitude:  # the terms cancel (an open direction of the box needs this)
-            continue
-        if combined > 0.0:
-            supremum += combined * (upper[j] + reach)
-        elif combined < 0.0:
-            supremum += combined * (lower[j] - reach)
-    return supremum < needed
+        if abs(combined[j]) <= _CANCELLED * magnitude:  # the terms cancel (an open direction of the box needs this)
+            combined[j] = 0.0
+    return supremum + _box_supremum(combined, lower, upper, reach, 1.0) < needed
+
+
+@numba.njit(cache=True, inline="always")
+def _widening(bounds, lower, upper, rate):
+    """(the rows' residual tolerance, how far past the box an accepted answer may lie: twice the bounds')."""
+    largest, widest = 0.0, rate
+    for bound in bounds:
+        largest = max(largest, abs(bound))
+    for j in range(lower.size):
+        if math.isfinite(lower[j]):
+            widest = max(widest, abs(lower[j]))
+        if math.isfinite(upper[j]):
+            widest = max(widest, abs(upper[j]))
+    return RESIDUAL_TOLERANCE * (1.0 + largest), 2.0 * RESIDUAL_TOLERANCE * (1.0 + widest)
 
 
 @numba.njit(cache=True)
 def _accept(rows, norms, bounds, lower, upper, rate, y):
     """Every row and bound holds at y to :data:`RESIDUAL_TOLERANCE`; then y's overshoots are set onto the box."""
     size, count = lower.size, bounds.size
-    tolerance = RESIDUAL_TOLERANCE * (1.0 + np.max(np.abs(bounds)))
+    tolerance = _widening(bounds, lower, upper, rate)[0]
     for i in range(count):
         if not _dot(rows[i], y, size) + norms[i] * y[size + i] >= bounds[i] - tolerance:
             return False
@@ -685,7 +721,7 @@ def _accept(rows, norms, bounds, lower, upper, rate, y):
     return True
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _dot(a, b, size):
     """Σ aⱼbⱼ over the first ``size`` entries, in order (a BLAS call costs more at these sizes)."""
     value = 0.0
@@ -694,24 +730,16 @@ def _dot(a, b, size):
     return value
 
 
-@numba.njit(cache=True)
-def _column_dot(matrix, c, vector):
-    """matrix[:, c]·vector."""
-    value = 0.0
-    for k in range(vector.size):
-        value += matrix[k, c] * vector[k]
-    return value
-
-
-@numba.njit(cache=True)
-def _box_minimum(row, lower, upper):
-    """min over the box of row·y (``-inf`` when the box is open in a direction the row sees)."""
+@numba.njit(cache=True, inline="always")
+def _box_supremum(row, lower, upper, widening, sign):
+    """max of sign·row·y over the box widened by ``widening`` (``inf`` when open in a direction the row sees)."""
     value = 0.0
     for j in range(row.size):
-        if row[j] > 0.0:
-            value += row[j] * lower[j]
-        elif row[j] < 0.0:
-            value += row[j] * upper[j]
+        a = sign * row[j]
+        if a > 0.0:
+            value += a * (upper[j] + widening)
+        elif a < 0.0:
+            value += a * (lower[j] - widening)
     return value
 
 
