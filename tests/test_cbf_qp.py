@@ -133,8 +133,8 @@ def compiled_and_daqp(weights, reference, lower, upper, rows, norms, bounds, rat
     problem = packed_problem(weights, reference, lower, upper, rows, norms, bounds)
     out = np.empty(size + 2 * count + 2)
     status = qp._solve_layout(problem, size, count, rate, out)
-    return (qp._STATUSES[status] if status != qp._UNDECIDED else "undecided", out[:size + count],
-            out[size + count:-2].astype(bool), qp.SOLVERS[int(out[-2])]), qp._daqp(problem, size, count, rate)
+    return (qp._STATUSES[status] if status != qp._UNDECIDED else "undecided", out[2:2 + size + count],
+            out[2 + size + count:].astype(bool), qp.SOLVERS[int(out[0])]), qp._daqp(problem, size, count, rate)
 
 
 def random_problem(kind: str, count: int, rate: float):
@@ -306,16 +306,15 @@ def test_translational_keep_reduces_a_rotation_that_makes_the_rows_infeasible() 
 
 def test_a_row_that_fails_everywhere_is_called_infeasible_only_where_the_solvers_could_only_agree(monkeypatch) -> None:
     """A row that fails everywhere in the (widened) box makes the compiled solve report infeasible without solving:
-    the kept rotation's usual way of making translational keep's first QP infeasible. On every such stage problem of
-    the filter, the active set itself and DAQP report infeasible too."""
+    the kept rotation's usual way of making translational keep's first QP infeasible. On every such first QP of the
+    filter, the active set itself and DAQP report infeasible too."""
     from aegis_gym.cbf import filter as filter_module
 
-    problems = []
+    calls = []
 
-    def recorded(packed, count, free, scaled, *args):
-        answer = qp.solve_motion_rows(packed, count, free, scaled, *args)
-        problems.append((answer[-1], free + scaled, count, args[-1]))
-        return answer
+    def recorded(*args):
+        calls.append(args)
+        return qp.solve_motion_rows(*args)
 
     monkeypatch.setattr(filter_module, "solve_motion_rows", recorded)
     for case in range(40):
@@ -325,17 +324,20 @@ def test_a_row_that_fails_everywhere_is_called_infeasible_only_where_the_solvers
         cbf.filter_protected(np.zeros(7), bodies, obstacles)
         cbf.filter_protected(action, bodies, obstacles)
     decided = 0
-    for problem, size, count, rate in problems:
-        weights, reference, lower, upper, rows, norms, bounds = map(np.array, qp.problem_lists(problem, size, count))
-        rows = rows.reshape(count, size)
+    for packed, count, free, keep, weight, rotation_weight, bound, rate in calls:
+        rotation = np.clip(packed[-3:], -bound, bound)
+        problem = np.empty(qp._layout_size(free, count))
+        qp._stage_problem(packed, count, free, False, rotation, weight, rotation_weight, bound, problem)  # the first QP
+        weights, reference, lower, upper, rows, norms, bounds = map(np.array, qp.problem_lists(problem, free, count))
+        rows = rows.reshape(count, free)
         if not any(qp._certainly_infeasible(rows, norms, bounds, lower, upper, rate, np.eye(count)[i])
                    for i in range(count)):
             continue
         decided += 1
-        y, active, certificate = np.empty(size + count), np.zeros(count), np.zeros(count)
+        y, active, certificate = np.empty(free + count), np.zeros(count), np.zeros(count)
         assert qp._active_set(weights, reference, lower, upper, rows, norms, bounds, rate, y, active,
                               certificate) == qp._INFEASIBLE
-        assert qp._daqp(problem, size, count, rate)[2] == "infeasible"
+        assert qp._daqp(problem, free, count, rate)[2] == "infeasible"
     assert decided >= 5, decided
 
 
@@ -420,13 +422,13 @@ def test_an_undecided_problem_goes_to_daqp_and_a_daqp_failure_stops_the_motion(m
     action = np.array([1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.5])
     safe, report = EllipsoidCBF().filter(action, position, quat, obstacles)
     assert report.feasible and report.solver == "active_set" and len(report.binding) == 2
-    compiled = qp._solve_motion
+    compiled = qp._solve_stages
 
     def undecided(*args):
-        compiled(*args)  # the stage's problem is built
+        compiled(*args)  # the QP is built
         return qp._UNDECIDED
 
-    monkeypatch.setattr(qp, "_solve_motion", undecided)
+    monkeypatch.setattr(qp, "_solve_stages", undecided)
     daqp_safe, daqp_report = EllipsoidCBF().filter(action, position, quat, obstacles)
     assert daqp_report.feasible and daqp_report.solver == "daqp" and daqp_report.binding == report.binding
     np.testing.assert_allclose(daqp_safe, safe, rtol=0.0, atol=1e-9)

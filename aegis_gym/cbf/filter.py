@@ -610,27 +610,19 @@ class EllipsoidCBF:
             fast = self._project(nominal, rows[0])  # the common case in plain floats
             if fast is not None:
                 return fast
-        if self._full:
-            rotation, scale = nominal[3:6], 1.0
-        else:
-            rotation = ([-bound if value < -bound else (bound if value > bound else value) for value in nominal[3:6]]
-                        if keep else _NO_ROTATION)
-            scale = 1.0 if keep else 0.0
-        clipped = not max(map(abs, nominal[:6] if self._full or keep else nominal[:3])) <= bound
         _, _, coefficients, constants, _, _, norms = zip(*rows)  # _Row fields
-        packed = pack_motion_rows(coefficients, constants, norms, [*nominal[:3], *rotation])
         free, rate = self._motion, self.max_virtual_rate
         # translational keep: if the kept rotation r makes the rows infeasible, the rotation becomes s·r, s ∈ [0, 1],
-        # priced like the rotation it removes
-        for scaled in (False, True) if keep and any(rotation) else (False,):
-            x, sigmas, status, used, solver, active, problem = solve_motion_rows(
-                packed, count, free, scaled, self._weight, self._rotation_weight, bound, rate)
-            if status == "numerical":
-                return self._stop(nominal, count, _Outcome(True, False, 0, "numerical", 0.0, clipped, "none"))
-            if status == "optimal":
-                applied = x[free] if scaled else scale
-                return (self._action(x, rotation, applied, nominal), sigmas, active,
-                        _new(_Outcome, (scaled or solver != "none", True, used, "none", applied, clipped, solver)))
+        # priced like the rotation it removes (the QP's second try)
+        x, sigmas, status, used, solver, active, scaled, clipped, rotation, problem = solve_motion_rows(
+            pack_motion_rows(coefficients, constants, norms, nominal[:6]), count, free, keep, self._weight,
+            self._rotation_weight, bound, rate)
+        scale = x[free] if scaled else (1.0 if self._full or keep else 0.0)
+        if status == "optimal":
+            return (self._action(x, rotation, scale, nominal), sigmas, active,
+                    _new(_Outcome, (scaled or solver != "none", True, used, "none", scale, clipped, solver)))
+        if status == "numerical":
+            return self._stop(nominal, count, _Outcome(True, False, 0, "numerical", 0.0, clipped, "none"))
         reason = "infeasible" if status == "infeasible" else "solver"
         # Fallback, by its definition: the smallest worst violation s* (an LP), then the QP with every row
         # relaxed by s* (the closest action among the least violating ones), on the last stage's problem.

@@ -193,10 +193,11 @@ def solve_rows(
 
 
 def pack_motion_rows(coefficients: Sequence[Sequence[float]], constants: Sequence[float], tangent_norms: Sequence[float],
-                     motion: Sequence[float]) -> np.ndarray:
-    """[C (m × 6), β (m), t (m), motion (6)] in one array for :func:`solve_motion_rows` (one ``struct`` call)."""
+                     nominal: Sequence[float]) -> np.ndarray:
+    """[C (m × 6), β (m), t (m), nominal motion (6)] in one array for :func:`solve_motion_rows` (one ``struct`` call)."""
     packed = np.empty(8 * len(constants) + 6)
-    _packer(packed.size).pack_into(packed, 0, *chain.from_iterable(coefficients), *constants, *tangent_norms, *motion)
+    _packer(packed.size).pack_into(packed, 0, *chain.from_iterable(coefficients), *constants, *tangent_norms,
+                                   *nominal)
     return packed
 
 
@@ -204,33 +205,49 @@ def solve_motion_rows(
     packed: np.ndarray,
     count: int,
     free: int,
-    scaled: bool,
+    keep: bool,
     weight: float,
     rotation_weight: float,
     action_bound: float,
     max_virtual_rate: float,
-) -> tuple[list[float], list[float], str, int, str, list[bool], np.ndarray]:
-    """One stage of the filter's QP (:mod:`aegis_gym.cbf.filter`), built from its rows in the compiled call.
+) -> tuple[list[float], list[float], str, int, str, list[bool], bool, bool, list[float], np.ndarray]:
+    """The filter's QP (:mod:`aegis_gym.cbf.filter`) from its rows, built and solved in the compiled call.
 
-    ``packed`` (:func:`pack_motion_rows`) holds [C (count × 6), β (count), t (count), m (6)]: rows cᵢ·ξ + tᵢσᵢ + βᵢ ≥ 0 on the
-    six motion entries ξ of the action, and the motion m the stage starts from. The decision x is
-    ξ's first ``free`` entries (6 or 3, reference m[:free], weights ``weight`` on translation and
-    ``rotation_weight`` on rotation entries, box ±``action_bound``). With ``free = 3`` the rotation
-    entries are fixed: at m[3:6], a known term of every row, or, when ``scaled``, at s·m[3:6] with
-    s ∈ [0, 1] one more decision (weight ``rotation_weight``·‖m[3:6]‖², reference 1).
+    ``packed`` (:func:`pack_motion_rows`) holds [C (count × 6), β (count), t (count), m (6)]: rows
+    cᵢ·ξ + tᵢσᵢ + βᵢ ≥ 0 on the six motion entries ξ of the action, and the nominal motion m. The
+    decision x is ξ's first ``free`` entries (6 or 3; reference m[:free], weights ``weight`` on
+    translation and ``rotation_weight`` on rotation entries, box ±``action_bound``). With
+    ``free = 3`` the rotation entries are fixed at r: with ``keep``, m[3:6] clipped to the box, a
+    known term of every row, and, if that QP is infeasible and r ≠ 0, a second QP where they are
+    s·r with s ∈ [0, 1] one more decision (weight ``rotation_weight``·‖r‖², reference 1);
+    otherwise r = 0.
 
     Returns:
-        ``(x, σ, status, rows_used, solver, active rows, problem)``: status ``"numerical"`` when a
-        row is not finite; ``problem`` is the stage's problem in the layout of :func:`problem_lists`.
+        ``(x, σ, status, rows_used, solver, active rows, scaled, clipped, r, problem)``: ``scaled``
+        says that x ends with s (the second QP); ``clipped`` that m lay outside the box (its
+        rotation only with ``keep``); status ``"numerical"`` when a row is not finite; ``problem``
+        the last QP tried, in the layout of :func:`problem_lists` (size ``free + scaled``).
     """
-    size = free + scaled
-    problem = np.empty(_layout_size(size, count))
-    out = np.empty(size + 2 * count + 2)
-    status = _solve_motion(packed, count, free, scaled, weight, rotation_weight, action_bound, max_virtual_rate,
-                           problem, out)
-    if status == _NUMERICAL:
-        return [], [], "numerical", 0, "none", [], problem
-    return (*_answer(status, out, problem, size, count, max_virtual_rate), problem)
+    first = 0
+    while True:  # a QP the active set leaves undecided goes to DAQP; an infeasible first one, on to the second
+        problem, out = np.empty(_layout_size(free + 1, count)), np.empty(8 + free + 1 + 2 * count)
+        status = _solve_stages(packed, count, free, keep, first, weight, rotation_weight, action_bound,
+                               max_virtual_rate, problem, out)
+        values = out.tolist()
+        stage, stages, clipped, rotation = int(values[0]), int(values[1]), values[2] > 0.0, values[3:6]
+        size = free + stage
+        if status == _OPTIMAL:  # the common case, without a call
+            total = 8 + size + count
+            return (values[8:8 + size], values[8 + size:total], "optimal", int(values[7]), SOLVERS[int(values[6])],
+                    list(map(bool, values[total:total + count])), stage == 1, clipped, rotation, problem)
+        if status == _NUMERICAL:
+            return [], [], "numerical", 0, "none", [], False, clipped, rotation, problem
+        if status != _UNDECIDED:
+            return (*_answer(status, values[6:], size, count), stage == 1, clipped, rotation, problem)
+        x, sigma, text, active = _daqp(problem, size, count, max_virtual_rate)
+        if text == "optimal" or stage + 1 == stages:
+            return x, sigma, text, count, "daqp", active, stage == 1, clipped, rotation, problem
+        first = stage + 1
 
 
 def problem_lists(problem: np.ndarray, size: int, count: int) -> tuple[list, ...]:
@@ -242,27 +259,27 @@ def problem_lists(problem: np.ndarray, size: int, count: int) -> tuple[list, ...
     values = problem.tolist()
     return (values[:size], values[size:2 * size], values[2 * size:3 * size], values[3 * size:4 * size],
             problem[4 * size:corner].reshape(count, size).tolist(), values[corner:corner + count],
-            values[corner + count:])
+            values[corner + count:corner + 2 * count])
 
 
 def _solve_packed(problem: np.ndarray, size: int, count: int,
                   rate: float) -> tuple[list[float], list[float], str, int, str, list[bool]]:
     out = np.empty(size + 2 * count + 2)
-    return _answer(_solve_layout(problem, size, count, rate, out), out, problem, size, count, rate)
-
-
-def _answer(status: int, out: np.ndarray, problem: np.ndarray, size: int, count: int,
-            rate: float) -> tuple[list[float], list[float], str, int, str, list[bool]]:
-    """The compiled solve's output as lists; DAQP's answer where the active set left the problem undecided."""
+    status = _solve_layout(problem, size, count, rate, out)
     if status == _UNDECIDED:
         x, sigma, text, active = _daqp(problem, size, count, rate)
         return x, sigma, text, count, "daqp", active
-    values = out.tolist()
-    solver, used = SOLVERS[int(values[-2])], int(values[-1])
+    return _answer(status, out.tolist(), size, count)
+
+
+def _answer(status: int, values: list[float], size: int,
+            count: int) -> tuple[list[float], list[float], str, int, str, list[bool]]:
+    """The compiled solve's output (:func:`_solve_layout`'s ``out`` as a list) as lists."""
+    solver, used = SOLVERS[int(values[0])], int(values[1])
     if status != _OPTIMAL:
         return [0.0] * size, [0.0] * count, _STATUSES[status], used, solver, [False] * count
-    total = size + count
-    return values[:size], values[size:total], "optimal", used, solver, list(map(bool, values[total:-2]))
+    total = 2 + size + count
+    return values[2:2 + size], values[2 + size:total], "optimal", used, solver, list(map(bool, values[total:total + count]))
 
 
 def least_violation(
@@ -326,41 +343,69 @@ def one_row(
 
 
 @numba.njit(cache=True)
-def _solve_motion(packed, count, free, scaled, weight, rotation_weight, bound, rate, problem, out):
-    """:func:`solve_motion_rows`: the stage's problem into ``problem``, then :func:`_solve_layout`."""
+def _solve_stages(packed, count, free, keep, first, weight, rotation_weight, bound, rate, problem, out):
+    """:func:`solve_motion_rows` from QP ``first`` on (0 or 1): each QP into ``problem``, then :func:`_solve_layout`.
+
+    Writes ``out`` = [the QP that ended it (0, 1), how many there are (1, 2), clipped (0/1), r (3), then
+    :func:`_solve_layout`'s ``out`` for it]; returns its status code.
+    """
     for value in packed[:8 * count]:
         if not math.isfinite(value):
             return _NUMERICAL
+    nominal = packed[8 * count:]
+    rotation = out[3:6]
+    clipped = False
+    for j in range(6):
+        if j < free or keep:
+            clipped = clipped or not abs(nominal[j]) <= bound
+        if j >= 3:
+            rotation[j - 3] = min(max(nominal[j], -bound), bound) if keep and free < 6 else 0.0
+    stages = 2 if keep and free < 6 and (rotation[0] != 0.0 or rotation[1] != 0.0 or rotation[2] != 0.0) else 1
+    out[1], out[2] = stages, clipped
+    status = _INFEASIBLE
+    for stage in range(first, stages):
+        out[0] = stage
+        size = free + stage
+        _stage_problem(packed, count, free, stage == 1, rotation, weight, rotation_weight, bound, problem)
+        status = _solve_layout(problem, size, count, rate, out[6:])
+        if status != _INFEASIBLE:
+            break
+    return status
+
+
+@numba.njit(cache=True, inline="always")
+def _stage_problem(packed, count, free, scaled, rotation, weight, rotation_weight, bound, problem):
+    """One QP of :func:`solve_motion_rows` in the layout of :func:`problem_lists` (``scaled``: the second)."""
+    nominal = packed[8 * count:]
     size = free + scaled
     corner = 4 * size + count * size
-    motion = packed[8 * count:]
     for j in range(size):
         problem[j] = weight if j < 3 else rotation_weight
-        problem[size + j] = motion[j] if j < free else 1.0
+        problem[size + j] = nominal[j] if j < free else 1.0
         problem[2 * size + j] = -bound if j < free else 0.0
         problem[3 * size + j] = bound if j < free else 1.0
-    if scaled:  # the rotation's weight times ‖m[3:6]‖²
-        problem[free] = rotation_weight * (motion[3] * motion[3] + motion[4] * motion[4] + motion[5] * motion[5])
+    if scaled:  # the rotation's weight times ‖r‖²
+        problem[free] = rotation_weight * (rotation[0] * rotation[0] + rotation[1] * rotation[1]
+                                           + rotation[2] * rotation[2])
     for i in range(count):
         coefficients = packed[6 * i:6 * i + 6]
         constant, turn = packed[6 * count + i], 0.0
         for j in range(free, 6):  # the fixed rotation's share of the row
-            constant += coefficients[j] * motion[j]
-            turn += coefficients[j] * motion[j]
+            constant += coefficients[j] * rotation[j - 3]
+            turn += coefficients[j] * rotation[j - 3]
         for j in range(free):
             problem[4 * size + i * size + j] = coefficients[j]
         if scaled:
             problem[4 * size + i * size + free] = turn
         problem[corner + i] = packed[7 * count + i]
         problem[corner + count + i] = -packed[6 * count + i] if scaled else -constant
-    return _solve_layout(problem, size, count, rate, out)
 
 
 @numba.njit(cache=True)
 def _solve_layout(problem, size, count, rate, out):
     """Solve the packed problem (layout of :func:`problem_lists`); return the status code.
 
-    Writes ``out`` = [y = (x, σ) (size + count), active rows (count, 0/1), solver index, rows used].
+    Writes ``out`` = [solver index, rows used, y = (x, σ) (size + count), active rows (count, 0/1)].
     """
     weights, reference = problem[:size], problem[size:2 * size]
     lower, upper = problem[2 * size:3 * size], problem[3 * size:4 * size]
@@ -368,7 +413,7 @@ def _solve_layout(problem, size, count, rate, out):
     rows = problem[4 * size:corner].reshape((count, size))
     norms, bounds = problem[corner:corner + count], problem[corner + count:corner + 2 * count]
     total = size + count
-    y, active = out[:total], out[total:total + count]
+    y, active = out[2:2 + total], out[2 + total:2 + total + count]
     y[:] = 0.0
     active[:] = 0.0
     for j in range(size):
@@ -378,7 +423,7 @@ def _solve_layout(problem, size, count, rate, out):
         if not _dot(rows[i], y, size) >= bounds[i]:
             failing += 1
             index = i
-    out[-2], out[-1] = _NONE, 0
+    out[0], out[1] = _NONE, 0
     if failing == 0:
         return _OPTIMAL
     if failing == 1:  # the others may all hold in the whole box: then they cannot bind
@@ -388,9 +433,9 @@ def _solve_layout(problem, size, count, rate, out):
                 alone = False
                 break
         if alone:
-            out[-2], out[-1] = _CLOSED_FORM, 1
+            out[0], out[1] = _CLOSED_FORM, 1
             return _row_alone(index, weights, reference, lower, upper, rows, norms, bounds, rate, y, active)
-    out[-2], out[-1] = _ACTIVE_SET, count
+    out[0], out[1] = _ACTIVE_SET, count
     tolerance, reach = _widening(bounds, lower, upper, rate)
     for i in range(count):  # a row that fails everywhere
         if norms[i] * (rate + reach) + _box_supremum(rows[i], lower, upper, reach, 1.0) < bounds[i] - tolerance:
