@@ -37,8 +37,9 @@ with cᵢ the motion part of gᵢTᵢ and βᵢ = gᵢ·dᵢ + α(hᵢ − margi
 term in translational mode). σᵢ ≥ 0 never binds (the row only pushes σ up); the upper bound keeps
 the virtual vector's extra turn below ``max_virtual_rate``·dt rad per step, so a row whose
 tangent is ~0 is a hard row rather than one satisfied by an unbounded swing of z. Then
-z ← normalise(z + dt·(k + σ/‖t‖)·t). One row: the exact breakpoint solution; several: DAQP
-(:mod:`aegis_gym.cbf.qp`). The executed action is the QP's own answer: no clip afterwards.
+z ← normalise(z + dt·(k + σ/‖t‖)·t). One row: the exact breakpoint solution; several: a compiled
+dual active-set method, with DAQP as its second opinion (:mod:`aegis_gym.cbf.qp`). The executed
+action is the QP's own answer: no clip afterwards.
 
 Modes. ``"full"``: x = the six motion entries. ``"translational"``: x = translation only and the
 rotation is ``rotation="zero"`` (the paper's authors' behaviour: the rotation command is zeroed
@@ -269,7 +270,8 @@ class FilterReport:
             where the rotation is a decision variable).
         clipped: the nominal motion lay outside the action box (its box projection was the reference point).
         qp_us: the QP's share of ``solve_us``, microseconds.
-        solver: ``"none"`` (no row active), ``"closed_form"`` or ``"daqp"``.
+        solver: one of :data:`~aegis_gym.cbf.qp.SOLVERS`: ``"none"`` (no row active), ``"closed_form"``,
+            ``"active_set"`` or ``"daqp"`` (where the active set left the QP undecided).
     """
 
     h: np.ndarray

@@ -8,10 +8,12 @@ x holds the motion (and, in the filter's second tries, a rotation scale); σᵢ 
 virtual-vector slack, so the row matrix is [C | diag(t)].
 
 A solve is one compiled call (numba, :func:`_solve_layout`) on the problem packed into one array
-(:func:`pack_problem`; the filter's stage problems are built from its rows inside the call, by
+(the layout of :func:`problem_lists`; the filter's QPs are built from its rows inside the call, by
 :func:`solve_motion_rows`). At the filter's 8 rows the Python around a solver (lists, packing,
-checks, a solver's wrapper) cost several times the arithmetic, so every stage below runs inside
-that call:
+checks, DAQP's wrapper) cost several times its arithmetic, so every stage below runs inside that
+call. (DAQP's C entry point is exported by its extension module, but without its headers: calling
+it through ctypes would mean transcribing its structs for one version, and would still leave the
+packing and checks in Python.)
 
 - **No row binds**: the box projection of the reference (σ = 0) is the answer when it satisfies
   every row.
@@ -36,7 +38,10 @@ that call:
   kind of method), finite, and detects infeasibility from the same steps; with H = I in u the
   factor of the active normals is an orthogonal matrix updated by Givens rotations on vectors of
   at most 6 + m entries. (A semismooth Newton on the row multipliers, y(λ) = clip(...), would need
-  a line search for convergence and a separate test for infeasibility.)
+  a line search for convergence and a separate test for infeasibility. A Cholesky factor of the
+  members' Gram matrix instead of the orthogonal one was tried: no faster at these sizes, and
+  its answers came out up to 30 times further from DAQP's, 3·10⁻⁷ on a fallback's
+  near-degenerate relaxed QP.)
 - **Checks**: an active-set answer counts only when every row and bound holds to
   :data:`RESIDUAL_TOLERANCE`; entries that overshoot a bound by rounding are then set onto it, so
   an answer never leaves the box. Its infeasibility counts only when the rows the certificate
