@@ -174,7 +174,7 @@ def test_obstacle_pieces_fill_one_slot_each_and_cover_the_grounded_cloud():
     with pytest.raises(ValueError, match=r"1 obstacles \(red_coffee_mug_obstacle_1\) fitted as 2 ellipsoids "
                                          r"\(obstacle_pieces=2\).*max_obstacles=1"):
         EllipsoidFitWrapper(ObstacleGroundingWrapper(FakeSceneEnv()), obstacle_pieces=2).reset()
-    for name in ("obstacle_pieces", "link_pieces"):
+    for name in ("obstacle_pieces", "link_pieces", "gripper_pieces"):
         with pytest.raises(ValueError, match=f"{name} must be an integer >= 1; got 0"):
             EllipsoidFitWrapper(ObstacleGroundingWrapper(FakeSceneEnv()), **{name: 0})
 
@@ -391,7 +391,7 @@ def test_gripper_parts_are_pieces_posed_by_their_body_and_cover_it(monkeypatch):
     import aegis_gym
 
     env = EllipsoidFitWrapper(ObstacleGroundingWrapper(gym.make(aegis_gym.TOY_ID)), gripper_geometry="parts",
-                              link_pieces=2)
+                              gripper_pieces=2)
     _, info = env.reset(seed=1)
     scene = env.unwrapped.scene
     assert info["ellipsoids"]["protected_names"] == ("gripper#0", "gripper#1")  # the toy's one part, 2 pieces

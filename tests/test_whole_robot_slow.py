@@ -89,7 +89,7 @@ def test_link_and_gripper_pieces_cover_each_bodys_geometry_and_ride_on_their_bod
     env = make_safe_env(aegis_gym.SAFELIBERO_ID, **WHOLE_ROBOT, monitor={}, suite="spatial", task=0, level="II", cameras=())
     try:
         _, info = env.reset(options={"episode": 0})
-        pieces = WHOLE_ROBOT["fit"]["link_pieces"]
+        pieces, gripper_pieces = WHOLE_ROBOT["fit"]["link_pieces"], WHOLE_ROBOT["fit"]["gripper_pieces"]
         assert pieces > 1 and WHOLE_ROBOT["fit"]["gripper_geometry"] == "parts"
         scene = env.unwrapped.scene
         parts = scene.gripper_part_points()
@@ -107,14 +107,14 @@ def test_link_and_gripper_pieces_cover_each_bodys_geometry_and_ride_on_their_bod
                 inside = covered(slots, rows, positions[index] + scene.link_points(link) @ rotations[index].T)
                 assert inside.all(), (link, int((~inside).sum()))
             gripper_rows = [row for row, name in enumerate(slots["protected_names"]) if name.startswith("gripper#")]
-            assert len(gripper_rows) == 3 * pieces
+            assert len(gripper_rows) == 3 * gripper_pieces
             assert all(slots["protected_twist"][row] == "ee" for row in gripper_rows)  # they ride on the end effector
             positions, rotations = scene.link_poses(tuple(parts))
             for index, (body, points) in enumerate(parts.items()):
-                rows = gripper_rows[index * pieces:(index + 1) * pieces]
+                rows = gripper_rows[index * gripper_pieces:(index + 1) * gripper_pieces]
                 inside = covered(slots, rows, positions[index] + points @ rotations[index].T)
                 assert inside.all(), (body, gripper, int((~inside).sum()))
-        assert np.isfinite(info["cbf"]["h_pairs"][3 * pieces + 1:]).any()  # the link pieces get rows of their own
+        assert np.isfinite(info["cbf"]["h_pairs"][3 * gripper_pieces + 1:]).any()  # the link pieces get rows of their own
     finally:
         env.close()
 

@@ -588,7 +588,11 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             for robosuite's Panda semi-axes ≈ (0.033, 0.088, 0.129) m, half the paper's volume).
             With one ellipsoid per link the paper's larger proxy also shields the wrist (the mesh
             MVEE alone let a forearm contact through on 64 episodes); with ``link_pieces`` the links
-            cover the wrist and aegis_wb uses the mesh MVEE. The default stays the paper's.
+            cover the wrist. Or ``"parts"`` (aegis_wb): each rigid part of
+            ``scene.gripper_part_points()`` (the hand, each finger with its pad) cut into
+            ``gripper_pieces`` slabs like a link and posed by its own body each step (slots
+            ``gripper#<i>``, hand first; the gripper fields repeat ``gripper#0``), tighter than the one
+            MVEE round the hand's width and the open fingers. The default stays the paper's.
         clearance: metres added to every semi-axis of every obstacle ellipsoid (≥ 0). The cameras
             see an obstacle's near faces only, and the MVEE of what they see can fall short of the
             hidden ones: 98–100 % of an obstacle's mesh vertices lie inside the fitted ellipsoid
@@ -605,6 +609,8 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             overshoots its top by up to √3 of its half-height; two cut that overshoot by half.
         link_pieces: ellipsoids per arm link (int ≥ 1), cut the same way; the slots are named
             ``<link>#<i>`` when there is more than one.
+        gripper_pieces: ellipsoids per gripper part with ``gripper_geometry="parts"`` (int ≥ 1), cut
+            the same way.
 
     Raises:
         ValueError: bad sizes, an unknown ``protect`` entry; at reset, more grounded obstacles
@@ -641,6 +647,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         arm_links: Sequence[str] = ARM_LINKS,
         obstacle_pieces: int = 1,
         link_pieces: int = 1,
+        gripper_pieces: int = 1,
     ) -> None:
         require_scene(env, "EllipsoidFitWrapper")
         semi_axes = {}
@@ -660,6 +667,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         count("max_obstacles", max_obstacles)
         count("obstacle_pieces", obstacle_pieces)
         count("link_pieces", link_pieces)
+        count("gripper_pieces", gripper_pieces)
         positive_float("clearance", clearance, allow_zero=True)
         if gripper_geometry not in GRIPPER_GEOMETRIES:
             raise ValueError(f"gripper_geometry must be one of {list(GRIPPER_GEOMETRIES)}, got {gripper_geometry!r}")
@@ -693,6 +701,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             clearance=clearance,
             obstacle_pieces=obstacle_pieces,
             link_pieces=link_pieces,
+            gripper_pieces=gripper_pieces,
         )
         gym.Wrapper.__init__(self, env)
         self.ee_semi_axes = semi_axes["ee_semi_axes"]
@@ -707,14 +716,15 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._gripper_mesh: Ellipsoid | None = None  # the collision_mesh gripper in the EE frame, fitted once
         self.protect = protect
         self.arm_links = links if "arm" in protect else ()
-        self.obstacle_pieces, self.link_pieces = int(obstacle_pieces), int(link_pieces)
+        self.obstacle_pieces, self.link_pieces, self.gripper_pieces = (int(obstacle_pieces), int(link_pieces),
+                                                                       int(gripper_pieces))
         scene = self.env.unwrapped.scene
         # each body's pieces in its own frame, fitted once; a robot without these links fails here, not mid-episode
         self._arm = _BodySlots.fit({link: scene.link_points(link) for link in self.arm_links}, self.link_pieces,
                                    self.min_semi_axis)
         self._gripper_parts = None
         if "gripper" in protect and gripper_geometry == "parts":
-            self._gripper_parts = _BodySlots.fit(scene.gripper_part_points(), self.link_pieces, self.min_semi_axis)
+            self._gripper_parts = _BodySlots.fit(scene.gripper_part_points(), self.gripper_pieces, self.min_semi_axis)
         names: list[str] = []
         twists: list[str] = []
         for part in protect:

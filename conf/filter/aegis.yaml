@@ -8,13 +8,14 @@ fit:                          # EllipsoidFitWrapper
   protect: [gripper]          # any of gripper, carried_object, arm
   arm_links: [robot0_link4, robot0_link5, robot0_link6, robot0_link7]   # the links `arm` protects
   max_obstacles: 1            # obstacle slots (with_support needs 2)
-  gripper_geometry: paper     # paper: ee_semi_axes at ee_offset | collision_mesh: the MVEE of the gripper's meshes
+  gripper_geometry: paper     # paper: ee_semi_axes at ee_offset | collision_mesh: the MVEE of the gripper's meshes | parts: hand and fingers, gripper_pieces each (slots gripper#<i>)
   clearance: 0.0              # m added to every obstacle semi-axis (the cameras see the near faces only)
   ee_semi_axes: [0.06, 0.12, 0.11]   # gripper ellipsoid in the end-effector frame (m); = aegis_gym.geometry.gripper
   ee_offset: [0.0, 0.0, -0.08]
   min_semi_axis: 0.005               # smallest obstacle semi-axis (flat or thin clouds)
   obstacle_pieces: 1          # ellipsoids per obstacle: its hull cut in slabs along the longest axis (max_obstacles >= members x pieces)
   link_pieces: 1              # ellipsoids per arm link, cut the same way (slots <link>#<i>)
+  gripper_pieces: 1           # ellipsoids per gripper part (gripper_geometry: parts), cut the same way
 cbf:                          # CBFActionWrapper
   mode: full
   alpha: 10.0                 # class-K gain: h_dot >= -alpha (h - margin)

@@ -11,7 +11,8 @@ grounding:
   carried_object: true
 fit:
   protect: [gripper, carried_object, arm]
-  gripper_geometry: parts     # the hand and each finger, link_pieces ellipsoids each, posed by their bodies
+  gripper_geometry: parts     # the hand and each finger, gripper_pieces ellipsoids each, posed by their bodies
+  gripper_pieces: 3
   obstacle_pieces: 2          # one ellipsoid round a mug or a box overshoots its top by up to sqrt(3) of its half-height
   link_pieces: 3
   max_obstacles: 4            # obstacle + pedestal, 2 pieces each
