@@ -18,8 +18,9 @@ from cbf_scenes import (
     z_rate,
 )
 
-from aegis_gym.cbf import BarrierTerms, EllipsoidCBF, ProtectedEllipsoid, barrier, barrier_terms
-from aegis_gym.cbf.barrier import shape_entries
+from aegis_gym.cbf import BarrierTerms, EllipsoidCBF, ProtectedBodies, ProtectedEllipsoid, barrier, barrier_terms
+from aegis_gym.cbf.barrier import pair_terms, shape_entries
+from aegis_gym.cbf.filter import _pair_rows
 from aegis_gym.cbf.qp import SOLVERS
 from aegis_gym.geometry import Ellipsoid, contact_function, matrix_to_quat, quat_to_matrix
 
@@ -174,6 +175,77 @@ def test_barrier_terms_are_named() -> None:
     np.testing.assert_array_equal(terms.eta, value.dh_dp)
     np.testing.assert_array_equal(terms.zeta, value.dh_dtheta)
     np.testing.assert_array_equal(terms.mu, value.dh_dz)
+
+
+def random_pair_state() -> tuple[tuple[float, ...], ...]:
+    """:func:`barrier_terms`'s arguments for a random ellipsoid, a close obstacle, a unit z and a lever."""
+    ellipsoid = Ellipsoid(center=RNG.normal(size=3) * 0.3, rotation=random_rotation(), semi_axes=RNG.uniform(0.02, 0.1, 3))
+    obstacle = near_obstacle(ellipsoid)
+    z = RNG.normal(size=3)
+    return (tuple(ellipsoid.rotation.ravel().tolist()), tuple((1.0 / ellipsoid.semi_axes).tolist()),
+            tuple(ellipsoid.center.tolist()), tuple(obstacle.center.tolist()), shape_entries(obstacle),
+            tuple((z / np.linalg.norm(z)).tolist()), tuple((RNG.normal(size=3) * 0.1).tolist()))
+
+
+def test_compiled_barrier_terms_equal_the_interpreted_formulas() -> None:
+    """The compiled pair_terms (tuples or arrays) gives the interpreted Python arithmetic's values."""
+    for _ in range(200):
+        state = random_pair_state()
+        expected = np.array(pair_terms.py_func(*state))
+        np.testing.assert_allclose(pair_terms(*state), expected, rtol=0.0, atol=1e-12)
+        np.testing.assert_allclose(pair_terms(*map(np.array, state)), expected, rtol=0.0, atol=1e-12)
+        terms = barrier_terms(*state)
+        np.testing.assert_allclose([terms.h, *terms.eta, *terms.zeta, *terms.mu], expected, rtol=0.0, atol=1e-12)
+
+
+def test_barrier_terms_of_degenerate_floats_are_nan() -> None:
+    """d = ‖Q̄ᵢ⁻¹z‖ underflows to 0 (inverse semi-axes far below float resolution): every term NaN, nothing raised."""
+    state = list(random_pair_state())
+    state[1] = (1e-200, 1e-200, 1e-200)
+    terms = barrier_terms(*state)
+    assert np.isnan([terms.h, *terms.eta, *terms.zeta, *terms.mu]).all()
+
+
+def test_the_compiled_rows_are_the_rows_of_barrier_terms() -> None:
+    """Every row of _pair_rows (coefficients g·T with the rotation rate, β, ‖t‖, h, z, t) against barrier_terms."""
+    alpha, margin, k, rate = 10.0, 0.002, 10.0, 10.0
+    for _ in range(20):
+        bodies, _ = random_bodies(4)
+        stacked = ProtectedBodies.stack(bodies)
+        obstacles = [near_obstacle(body.ellipsoid) for body in bodies[:3]]
+        pairs = RNG.random((len(bodies), len(obstacles))) < 0.7
+        body_rows, obstacle_rows = np.nonzero(pairs)
+        zs = RNG.normal(size=(len(bodies), len(obstacles), 3))
+        zs /= np.linalg.norm(zs, axis=2, keepdims=True)
+        zs[RNG.random(zs.shape[:2]) < 0.3] = np.nan  # new pairs: from the centre direction
+        action = RNG.uniform(-1.0, 1.0, 7)
+        centers = np.array([obstacle.center for obstacle in obstacles])
+        shapes = np.array([shape_entries(obstacle) for obstacle in obstacles])
+        packed, rows = _pair_rows(stacked.centers, stacked.rotations.reshape(-1, 9), 1.0 / stacked.semi_axes,
+                                  stacked.levers, stacked.twist_maps, stacked.drifts, centers, shapes, body_rows,
+                                  obstacle_rows, zs[body_rows, obstacle_rows], action, alpha, margin, k, rate)
+        count = len(body_rows)
+        np.testing.assert_array_equal(packed[8 * count:], action[:6])
+        for i, (b, j) in enumerate(zip(body_rows, obstacle_rows)):
+            body, obstacle = stacked_body(stacked, b), obstacles[j]
+            z = zs[b, j] if np.isfinite(zs[b, j, 0]) else (obstacle.center - body[2]) / np.linalg.norm(obstacle.center
+                                                                                                       - body[2])
+            h, eta, zeta, mu = barrier_terms(body[0], body[1], tuple(body[2]), tuple(obstacle.center),
+                                             shape_entries(obstacle), tuple(z), tuple(body[3]))
+            gradient = np.array([*eta, *zeta])
+            coefficient = gradient @ stacked.twist_maps[b] * [1.0, 1.0, 1.0, rate, rate, rate]
+            tangent = np.array(mu) - np.dot(mu, z) * z
+            constant = alpha * (h - margin) + gradient @ stacked.drifts[b] + k * tangent @ tangent
+            np.testing.assert_allclose(packed[6 * i:6 * i + 6], coefficient, rtol=0.0, atol=1e-12)
+            np.testing.assert_allclose([packed[6 * count + i], packed[7 * count + i]],
+                                       [constant, np.linalg.norm(tangent)], rtol=0.0, atol=1e-12)
+            np.testing.assert_allclose(rows[i], [h, *z, *tangent, np.linalg.norm(tangent)], rtol=0.0, atol=1e-12)
+
+
+def stacked_body(bodies: ProtectedBodies, index: int) -> tuple:
+    """(R row-major, 1/q, centre, lever) of one stacked body, as barrier_terms takes them."""
+    return (tuple(bodies.rotations[index].ravel()), tuple(1.0 / bodies.semi_axes[index]), bodies.centers[index],
+            bodies.levers[index])
 
 
 # --- the filter over pairs ----------------------------------------------------------------------------

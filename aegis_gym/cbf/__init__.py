@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from aegis_gym.cbf.barrier import BarrierTerms, BarrierValue, barrier, barrier_terms, separation_distance
-from aegis_gym.cbf.filter import EllipsoidCBF, FilterReport, ProtectedEllipsoid
+from aegis_gym.cbf.filter import EllipsoidCBF, FilterReport, ProtectedBodies, ProtectedEllipsoid
 from aegis_gym.cbf.qp import CBFQPSolution, solve_cbf_qp
 
 __all__ = [
@@ -12,6 +12,7 @@ __all__ = [
     "CBFQPSolution",
     "EllipsoidCBF",
     "FilterReport",
+    "ProtectedBodies",
     "ProtectedEllipsoid",
     "barrier",
     "barrier_terms",

@@ -29,13 +29,14 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import numba
 import numpy as np
 from scipy.optimize import minimize
 
 from aegis_gym.geometry import Ellipsoid
 from aegis_gym.checks import finite_array
 
-__all__ = ["BarrierTerms", "BarrierValue", "barrier", "barrier_terms", "separation_distance"]
+__all__ = ["BarrierTerms", "BarrierValue", "barrier", "barrier_terms", "pair_terms", "separation_distance"]
 
 Vector3 = tuple[float, float, float]
 
@@ -82,10 +83,7 @@ def barrier_terms(
     z: tuple[float, float, float],
     lever: tuple[float, float, float],
 ) -> BarrierTerms:
-    """h, η, ζ (about ``pᵢ − lever``), μ in plain floats: the one implementation of the formulas.
-
-    Plain-float arithmetic, because the filter calls this every control step and numpy's
-    per-call overhead on 3-vectors would dominate.
+    """h, η, ζ (about ``pᵢ − lever``), μ in plain floats, from :func:`pair_terms`.
 
     Args:
         rotation: Rᵢ row-major (9 floats).
@@ -97,10 +95,26 @@ def barrier_terms(
         lever: ℓ = pᵢ − pivot (zeros: rotation about the ellipsoid centre).
 
     Returns:
-        :class:`BarrierTerms` ``(h, eta, zeta, mu)``.
+        :class:`BarrierTerms` ``(h, eta, zeta, mu)``; every entry NaN where d or t is 0 (degenerate
+        floats, e.g. an obstacle far below float resolution).
     """
-    s00, s01, s02, s11, s12, s22 = obstacle_shape
-    z0, z1, z2 = z
+    h, n0, n1, n2, k0, k1, k2, m0, m1, m2 = pair_terms(tuple(rotation), tuple(inv_semi_axes), tuple(center),
+                                                       tuple(obstacle_center), tuple(obstacle_shape), tuple(z),
+                                                       tuple(lever))
+    return BarrierTerms(h, (n0, n1, n2), (k0, k1, k2), (m0, m1, m2))
+
+
+@numba.njit(cache=True, error_model="numpy")
+def pair_terms(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape, z, lever):
+    """(h, η, ζ + ℓ × η, μ) as ten floats: the one implementation of the formulas (module docstring).
+
+    Compiled, because the filter builds every row of a step in one compiled call
+    (:mod:`aegis_gym.cbf.filter`); the arguments are the flat entries :func:`barrier_terms` lists,
+    as tuples or 1-D arrays. NaN throughout where d or t is 0.
+    """
+    s00, s01, s02, s11, s12, s22 = (obstacle_shape[0], obstacle_shape[1], obstacle_shape[2], obstacle_shape[3],
+                                    obstacle_shape[4], obstacle_shape[5])
+    z0, z1, z2 = z[0], z[1], z[2]
     e0, e1, e2 = obstacle_center[0] - center[0], obstacle_center[1] - center[1], obstacle_center[2] - center[2]
     a0, a1, a2 = _inverse_radius_times(rotation, inv_semi_axes, z0, z1, z2)
     d = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
@@ -108,6 +122,9 @@ def barrier_terms(
     sa1 = s01 * a0 + s11 * a1 + s12 * a2
     sa2 = s02 * a0 + s12 * a1 + s22 * a2
     t = math.sqrt(a0 * sa0 + a1 * sa1 + a2 * sa2)
+    if d == 0.0 or t == 0.0:
+        nan = math.nan
+        return nan, nan, nan, nan, nan, nan, nan, nan, nan, nan
     ea = e0 * a0 + e1 * a1 + e2 * a2
     inv_d = 1.0 / d
     h = (ea - t - 1.0) * inv_d
@@ -118,24 +135,20 @@ def barrier_terms(
     g2 = e2 * inv_d - sa2 * inv_sigma + rho_d3 * a2
     m0, m1, m2 = _inverse_radius_times(rotation, inv_semi_axes, g0, g1, g2)  # μ = Q̄ᵢ⁻¹g
     n0, n1, n2 = -a0 * inv_d, -a1 * inv_d, -a2 * inv_d
-    l0, l1, l2 = lever
+    l0, l1, l2 = lever[0], lever[1], lever[2]
     # ζ = μ × z − g × a + ℓ × η
     k0 = (m1 * z2 - m2 * z1) - (g1 * a2 - g2 * a1) + (l1 * n2 - l2 * n1)
     k1 = (m2 * z0 - m0 * z2) - (g2 * a0 - g0 * a2) + (l2 * n0 - l0 * n2)
     k2 = (m0 * z1 - m1 * z0) - (g0 * a1 - g1 * a0) + (l0 * n1 - l1 * n0)
-    return _new_terms(BarrierTerms, (h, (n0, n1, n2), (k0, k1, k2), (m0, m1, m2)))
+    return h, n0, n1, n2, k0, k1, k2, m0, m1, m2
 
 
-_new_terms = tuple.__new__
-"""Builds a :class:`BarrierTerms` without the generated ``__new__`` (a third of the cost, on the hot path)."""
-
-
-def _inverse_radius_times(
-    rotation: tuple[float, ...], inv_semi_axes: tuple[float, float, float], v0: float, v1: float, v2: float
-) -> tuple[float, float, float]:
+@numba.njit(cache=True, inline="always")
+def _inverse_radius_times(rotation, inv_semi_axes, v0, v1, v2):
     """Q̄ᵢ⁻¹v = R diag(1/q) Rᵀ v, through the ellipsoid's body frame."""
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rotation
-    w0, w1, w2 = inv_semi_axes
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = (rotation[0], rotation[1], rotation[2], rotation[3], rotation[4],
+                                                   rotation[5], rotation[6], rotation[7], rotation[8])
+    w0, w1, w2 = inv_semi_axes[0], inv_semi_axes[1], inv_semi_axes[2]
     b0 = (r00 * v0 + r10 * v1 + r20 * v2) * w0
     b1 = (r01 * v0 + r11 * v1 + r21 * v2) * w1
     b2 = (r02 * v0 + r12 * v1 + r22 * v2) * w2

@@ -67,10 +67,11 @@ from dataclasses import dataclass, field
 from operator import is_, mul
 from typing import NamedTuple
 
+import numba
 import numpy as np
 
-from aegis_gym.cbf.barrier import barrier_terms, shape_entries
-from aegis_gym.cbf.qp import least_violation, pack_motion_rows, problem_lists, solve_motion_rows, solve_rows
+from aegis_gym.cbf.barrier import pair_terms, shape_entries
+from aegis_gym.cbf.qp import least_violation, problem_lists, solve_motion_rows, solve_rows
 from aegis_gym.geometry import Ellipsoid
 from aegis_gym.checks import finite_array, positive_float, value_text
 from aegis_gym.geometry.rotations import quat_to_matrix, quat_to_matrix_entries
@@ -84,6 +85,7 @@ __all__ = [
     "ROTATIONS",
     "EllipsoidCBF",
     "FilterReport",
+    "ProtectedBodies",
     "ProtectedEllipsoid",
 ]
 
@@ -111,34 +113,11 @@ _BINDING_TOLERANCE = 1e-7
 QUAT_NORM_TOLERANCE = 1e-3
 """Accepted |‖q‖² − 1| of ``ee_quat`` (it is normalised before use)."""
 
-_NO_ROTATION = (0.0, 0.0, 0.0)
 _GRIPPER_ONLY = (GRIPPER,)
-
-Vector3 = tuple[float, float, float]
-
-
-class _Body(NamedTuple):
-    """A protected body in plain floats (what the rows are built from)."""
-
-    name: str
-    rotation: tuple[float, ...]  # R row-major
-    inv_semi_axes: Vector3
-    center: Vector3
-    lever: Vector3
-    twist_columns: tuple[tuple[float, ...], ...] | None  # columns of T; None = identity
-    drift: tuple[float, ...] | None
-
-
-class _Row(NamedTuple):
-    """One (body, obstacle) row: coefficient·ξ + tangent_norm·σ + constant ≥ 0 (plus the known rotation term)."""
-
-    key: tuple[str, int]
-    h: float
-    coefficient: tuple[float, ...]  # g·T, the six entries of ξ
-    constant: float  # g·d + α(h − margin) + k‖t‖²
-    z: Vector3
-    tangent: Vector3  # t = (I − zzᵀ)μ
-    tangent_norm: float
+_IDENTITY_TWIST = np.eye(6)[None]
+_NO_DRIFT = np.zeros((1, 6))
+_NEW_PAIR = (math.nan, math.nan, math.nan)
+"""The virtual vector handed to the row builder for a pair without one: it starts from the centre direction."""
 
 
 class _Outcome(NamedTuple):
@@ -190,7 +169,6 @@ class ProtectedEllipsoid:
     lever: np.ndarray
     twist_map: np.ndarray | None = None
     drift: np.ndarray | None = None
-    _body: _Body = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -203,7 +181,6 @@ class ProtectedEllipsoid:
         object.__setattr__(self, "lever", lever)
         object.__setattr__(self, "twist_map", twist_map)
         object.__setattr__(self, "drift", drift)
-        object.__setattr__(self, "_body", _body_of(self.name, self.ellipsoid, lever, twist_map, drift))
 
     @classmethod
     def trusted(
@@ -223,7 +200,6 @@ class ProtectedEllipsoid:
         for field_name, value in (("name", name), ("ellipsoid", ellipsoid), ("lever", lever),
                                   ("twist_map", twist_map), ("drift", drift)):
             object.__setattr__(body, field_name, value)
-        object.__setattr__(body, "_body", _body_of(name, ellipsoid, lever, twist_map, drift))
         return body
 
     @classmethod
@@ -242,6 +218,61 @@ class ProtectedEllipsoid:
         """
         ellipsoid = local.from_frame(position, quat_xyzw)
         return cls(name, ellipsoid, ellipsoid.center - finite_array("position", position, (3,)), twist_map, drift)
+
+
+class ProtectedBodies(NamedTuple):
+    """K protected bodies as stacked arrays: the form :meth:`EllipsoidCBF.filter_protected` builds its rows from.
+
+    What a list of :class:`ProtectedEllipsoid` becomes inside the filter, and what a wrapper can fill
+    straight from the simulator's arrays without one object per body (the hot path). Unchecked: the
+    values must be finite, of these shapes and dtype float64, the rotations orthonormal and the
+    semi-axes positive (as :meth:`ProtectedEllipsoid.trusted`).
+
+    Attributes:
+        names: the K unique names.
+        centers: (K, 3) ellipsoid centres, world frame.
+        rotations: (K, 3, 3) ellipsoid rotations.
+        semi_axes: (K, 3) semi-axes (m).
+        levers: (K, 3) ℓ = centre − the frame's origin.
+        twist_maps: (K, 6, 6) T (the identity for a body riding on the EE site).
+        drifts: (K, 6) d (zeros where none).
+
+    Example:
+        >>> bowl = ProtectedEllipsoid("carried_object", Ellipsoid.sphere([0.5, 0.0, 0.88], 0.04), [0.0, 0.0, -0.12])
+        >>> bodies = ProtectedBodies.stack([bowl])
+        >>> bodies.names, bodies.twist_maps.shape, bodies.drifts.tolist()
+        (('carried_object',), (1, 6, 6), [[0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    """
+
+    names: tuple[str, ...]
+    centers: np.ndarray
+    rotations: np.ndarray
+    semi_axes: np.ndarray
+    levers: np.ndarray
+    twist_maps: np.ndarray
+    drifts: np.ndarray
+
+    @classmethod
+    def stack(cls, protected: Sequence[ProtectedEllipsoid]) -> ProtectedBodies:
+        """The bodies of ``protected`` stacked in order (``twist_map=None`` → identity, ``drift=None`` → zeros).
+
+        Raises:
+            ValueError: an entry that is not a :class:`ProtectedEllipsoid`.
+        """
+        for index, body in enumerate(protected):
+            if not isinstance(body, ProtectedEllipsoid):
+                raise ValueError(f"protected[{index}] must be a ProtectedEllipsoid; got {type(body).__name__}")
+        count = len(protected)
+        return cls(
+            tuple([body.name for body in protected]),
+            np.array([body.ellipsoid.center for body in protected]).reshape(count, 3),
+            np.array([body.ellipsoid.rotation for body in protected]).reshape(count, 3, 3),
+            np.array([body.ellipsoid.semi_axes for body in protected]).reshape(count, 3),
+            np.array([body.lever for body in protected]).reshape(count, 3),
+            np.array([_IDENTITY_TWIST[0] if body.twist_map is None else body.twist_map
+                      for body in protected]).reshape(count, 6, 6),
+            np.array([_NO_DRIFT[0] if body.drift is None else body.drift for body in protected]).reshape(count, 6),
+        )
 
 
 @dataclass(slots=True)
@@ -369,7 +400,7 @@ class EllipsoidCBF:
         self.action_bound = positive_float("action_bound", action_bound)
         self.max_virtual_rate = positive_float("max_virtual_rate", max_virtual_rate)
         self.rotation_rate = positive_float("rotation_rate", rotation_rate)
-        self._inv_semi_axes = tuple((1.0 / semi_axes).tolist())
+        self._semi_axes = semi_axes.reshape(1, 3)
         self._offset = tuple(self.ee_offset.tolist())
         self._weight = PAPER_VELOCITY_WEIGHT / self.gain**2
         self._full = mode == "full"
@@ -383,7 +414,7 @@ class EllipsoidCBF:
         self._z: dict[tuple[str, int], tuple[float, float, float]] = {}
         self._names: tuple[str, ...] = ()
         self._obstacle_count = 0
-        self._constants: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
+        self._constants = (np.zeros((0, 3)), np.zeros((0, 6)))
         self._constant_sources: list[Ellipsoid] = []
 
     def reset(self) -> None:
@@ -391,7 +422,7 @@ class EllipsoidCBF:
         self._z = {}
         self._names = ()
         self._obstacle_count = 0
-        self._constants, self._constant_sources = [], []
+        self._constants, self._constant_sources = (np.zeros((0, 3)), np.zeros((0, 6))), []
 
     @property
     def virtual_states(self) -> np.ndarray:
@@ -435,7 +466,7 @@ class EllipsoidCBF:
         if not math.isfinite(sum(nominal) + sum(position) + sum(quat)):  # cheap screen, exact check if it trips
             _require_finite(("action", action), ("ee_pos", ee_pos), ("ee_quat", ee_quat))
         if not obstacles:
-            return self._step(action, nominal, (), [], obstacles, start)
+            return self._step(action, nominal, _NO_BODIES, obstacles, start)
         qx, qy, qz, qw = quat
         norm_sq = qx * qx + qy * qy + qz * qz + qw * qw
         if not abs(norm_sq - 1.0) <= QUAT_NORM_TOLERANCE:
@@ -446,13 +477,14 @@ class EllipsoidCBF:
         lever = (r00 * o0 + r01 * o1 + r02 * o2, r10 * o0 + r11 * o1 + r12 * o2, r20 * o0 + r21 * o1 + r22 * o2)
         px, py, pz = position
         center = (px + lever[0], py + lever[1], pz + lever[2])
-        body = _new(_Body, (GRIPPER, rotation, self._inv_semi_axes, center, lever, None, None))
-        return self._step(action, nominal, _GRIPPER_ONLY, [body], obstacles, start)
+        body = ProtectedBodies(_GRIPPER_ONLY, np.array([center]), np.array(rotation).reshape(1, 3, 3),
+                               self._semi_axes, np.array([lever]), _IDENTITY_TWIST, _NO_DRIFT)
+        return self._step(action, nominal, body, obstacles, start)
 
     def filter_protected(
         self,
         action: np.ndarray,
-        protected: Sequence[ProtectedEllipsoid],
+        protected: Sequence[ProtectedEllipsoid] | ProtectedBodies,
         obstacles: Sequence[Ellipsoid],
         pairs: np.ndarray | None = None,
     ) -> tuple[np.ndarray, FilterReport]:
@@ -460,7 +492,8 @@ class EllipsoidCBF:
 
         Args:
             action: (7,) nominal OSC_POSE action (see the module docstring for frames).
-            protected: the protected bodies at the current pose (unique names).
+            protected: the protected bodies at the current pose (unique names), or the same as
+                :class:`ProtectedBodies` (stacked arrays, unchecked: a wrapper's hot path).
             obstacles: obstacle ellipsoids. No obstacle or no protected body ⇒ the action is
                 returned unchanged.
             pairs: optional (len(protected), len(obstacles)) bool mask: rows only for the True
@@ -492,133 +525,91 @@ class EllipsoidCBF:
         nominal = action.tolist()
         if not math.isfinite(sum(nominal)):
             _require_finite(("action", action))
-        bodies = []
-        for index, body in enumerate(protected):
-            if not isinstance(body, ProtectedEllipsoid):
-                raise ValueError(f"protected[{index}] must be a ProtectedEllipsoid; got {type(body).__name__}")
-            bodies.append(body._body)
-        names = tuple([body.name for body in bodies])
+        bodies = protected if isinstance(protected, ProtectedBodies) else ProtectedBodies.stack(protected)
+        names = bodies.names
         if len(set(names)) != len(names):
             raise ValueError(f"protected names must be unique; got {list(names)}")
-        if not obstacles:
-            names, bodies = (), []
-        mask = None
-        if pairs is not None and bodies:
+        if not obstacles or not names:
+            return self._step(action, nominal, _NO_BODIES, obstacles, start)
+        if pairs is not None:
             pairs = np.asarray(pairs)
-            if pairs.shape != (len(bodies), len(obstacles)) or pairs.dtype != np.bool_:
-                raise ValueError(f"pairs must be a bool array of shape {(len(bodies), len(obstacles))} (protected × "
+            if pairs.shape != (len(names), len(obstacles)) or pairs.dtype != np.bool_:
+                raise ValueError(f"pairs must be a bool array of shape {(len(names), len(obstacles))} (protected × "
                                  f"obstacles); got {pairs.dtype} {pairs.shape}")
-            if not pairs.all():
-                mask = pairs.tolist()
-        return self._step(action, nominal, names, bodies, obstacles, start, mask)
+            if pairs.all():
+                pairs = None
+        return self._step(action, nominal, bodies, obstacles, start, pairs)
 
     def _step(
         self,
         action: np.ndarray,
         nominal: list[float],
-        names: tuple[str, ...],
-        bodies: list[_Body],
+        bodies: ProtectedBodies,
         obstacles: Sequence[Ellipsoid],
         start: float,
-        mask: list[list[bool]] | None = None,
+        pairs: np.ndarray | None = None,
     ) -> tuple[np.ndarray, FilterReport]:
-        """Rows for every pair (those of ``mask`` when given), the bounded QP, the virtual-state update and the report."""
-        count = len(obstacles)
+        """Rows for every pair (the True ones of ``pairs`` when given), the bounded QP, the virtual-state update and
+        the report."""
+        count, names = len(obstacles), bodies.names
         if count != self._obstacle_count:
             self._z, self._obstacle_count = {}, count
         if names != self._names:
             self._z = {key: z for key, z in self._z.items() if key[0] in names}
             self._names = names
-        if not bodies:
+        if not names:
             return action.copy(), FilterReport(np.full(count, math.inf), math.inf, False, True, _elapsed_us(start),
                                                0.0, pair_h=np.zeros((0, count)))
-        rows = self._rows(bodies, self._obstacle_constants(obstacles), mask)
-        position = {name: index for index, name in enumerate(names)} if mask is not None else None
-        if mask is not None:  # a pruned pair starts again from the centre direction when it comes back
-            self._z = {key: z for key, z in self._z.items() if mask[position[key[0]]][key[1]]}
-            if not rows:
+        body_rows, obstacle_rows = np.nonzero(np.ones((len(names), count), dtype=bool) if pairs is None else pairs)
+        keys = list(zip([names[row] for row in body_rows.tolist()], obstacle_rows.tolist()))
+        if pairs is not None:  # a pruned pair starts again from the centre direction when it comes back
+            kept = set(keys)
+            self._z = {key: z for key, z in self._z.items() if key in kept}
+            if not keys:
                 return action.copy(), FilterReport(np.full(count, math.inf), math.inf, False, True, _elapsed_us(start),
-                                                   0.0, pair_h=np.full((len(bodies), count), math.inf), protected=names)
+                                                   0.0, pair_h=np.full((len(names), count), math.inf), protected=names)
+        states = self._z
+        centers, shapes = self._obstacle_constants(obstacles)
+        packed, rows = _pair_rows(
+            bodies.centers, bodies.rotations.reshape(-1, 9), 1.0 / bodies.semi_axes, bodies.levers, bodies.twist_maps,
+            bodies.drifts, centers, shapes, body_rows, obstacle_rows, np.array([states.get(key, _NEW_PAIR) for key in keys]),
+            action, self.alpha, self.margin, self.k, self.rotation_rate)
         qp_start = time.perf_counter()
-        safe, sigmas, active, outcome = self._solve(nominal, rows)
+        safe, sigmas, active, outcome = self._solve(nominal, packed, len(keys))
         qp_us = _elapsed_us(qp_start)
-        dt, k, states = self.dt, self.k, self._z
-        for (key, _, _, _, z, tangent, tangent_norm), sigma in zip(rows, sigmas):  # _Row fields
-            step = dt * (k + sigma / tangent_norm if tangent_norm > 0.0 else k)
-            z0, z1, z2 = z[0] + step * tangent[0], z[1] + step * tangent[1], z[2] + step * tangent[2]
-            norm = math.sqrt(z0 * z0 + z1 * z1 + z2 * z2)
-            states[key] = (z0 / norm, z1 / norm, z2 / norm) if 0.0 < norm < math.inf else z  # NaN fails too
-        binding = tuple([row.key for row, bound_it in zip(rows, active) if bound_it])
-        h_values = [row.h for row in rows]
-        if mask is not None:
-            pair_h = np.full((len(bodies), count), math.inf)
-            for row in rows:
-                pair_h[position[row.key[0]], row.key[1]] = row.h
-            h = pair_h.min(axis=0)
-        elif len(bodies) == 1:
-            h = np.array(h_values)
-            pair_h = h.reshape(1, count)
+        states.update(zip(keys, map(tuple, _advanced(rows, np.array(sigmas, dtype=np.float64), self.dt,
+                                                     self.k).tolist())))
+        binding = tuple([key for key, bound_it in zip(keys, active) if bound_it])
+        h_values = rows[:, 0]
+        if pairs is not None:
+            pair_h = np.full((len(names), count), math.inf)
+            pair_h[body_rows, obstacle_rows] = h_values
         else:
-            pair_h = np.array(h_values).reshape(len(bodies), count)
-            h = np.array([min(h_values[j::count]) for j in range(count)])
-        report = FilterReport(h, min(h_values, default=math.inf), outcome.intervened, outcome.feasible, _elapsed_us(start),
-                              math.dist(safe, nominal), pair_h, names, binding, outcome.rows_used, outcome.fallback,
-                              outcome.rotation_scale, outcome.clipped, qp_us, outcome.solver)
+            pair_h = h_values.reshape(len(names), count)
+        h = pair_h.min(axis=0)
+        report = FilterReport(h, min(h_values.tolist(), default=math.inf), outcome.intervened, outcome.feasible,
+                              _elapsed_us(start), math.dist(safe, nominal), pair_h, names, binding, outcome.rows_used,
+                              outcome.fallback, outcome.rotation_scale, outcome.clipped, qp_us, outcome.solver)
         return np.array(safe), report
 
-    def _rows(self, bodies: list[_Body], constants: list[tuple], mask: list[list[bool]] | None = None) -> list[_Row]:
-        """One :class:`_Row` per (body, obstacle) pair (per True pair of ``mask``), bodies outer."""
-        alpha, margin, k, rate = self.alpha, self.margin, self.k, self.rotation_rate
-        rows = []
-        for body_index, (name, rotation, inv_semi_axes, center, lever, twist_columns, drift) in enumerate(bodies):
-            for index, (obstacle_center, obstacle_shape) in enumerate(constants):
-                if mask is not None and not mask[body_index][index]:
-                    continue
-                key = (name, index)
-                z = self._z.get(key)
-                if z is None:
-                    z = _unit((obstacle_center[0] - center[0], obstacle_center[1] - center[1],
-                               obstacle_center[2] - center[2]))
-                try:
-                    h, eta, zeta, mu = barrier_terms(rotation, inv_semi_axes, center, obstacle_center,
-                                                     obstacle_shape, z, lever)
-                except ZeroDivisionError:  # degenerate floats (an obstacle far below float resolution)
-                    h, eta, zeta, mu = math.nan, (math.nan,) * 3, (math.nan,) * 3, (math.nan,) * 3
-                gradient = eta + zeta
-                constant = alpha * (h - margin)
-                if twist_columns is None:
-                    coefficient = gradient
-                else:
-                    coefficient = tuple([sum(map(mul, gradient, column)) for column in twist_columns])
-                if rate != 1.0:  # ξ's rotation part is rotation_rate·action[3:6]
-                    coefficient = (*coefficient[:3], rate * coefficient[3], rate * coefficient[4], rate * coefficient[5])
-                if drift is not None:
-                    constant += sum(map(mul, gradient, drift))
-                mu_z = mu[0] * z[0] + mu[1] * z[1] + mu[2] * z[2]
-                tangent = (mu[0] - mu_z * z[0], mu[1] - mu_z * z[1], mu[2] - mu_z * z[2])
-                tangent_sq = tangent[0] * tangent[0] + tangent[1] * tangent[1] + tangent[2] * tangent[2]
-                rows.append(_new(_Row, (key, h, coefficient, constant + k * tangent_sq, z, tangent,
-                                        math.sqrt(tangent_sq))))
-        return rows
-
-    def _solve(self, nominal: list[float], rows: list[_Row]) -> tuple[list[float], list[float], list[bool], _Outcome]:
-        """The bounded QP, the keep-mode rotation reduction and the fallbacks.
+    def _solve(self, nominal: list[float], packed: np.ndarray,
+               count: int) -> tuple[list[float], list[float], list[bool], _Outcome]:
+        """The bounded QP of ``count`` rows (``packed`` in :func:`~aegis_gym.cbf.qp.solve_motion_rows`'s layout), the
+        keep-mode rotation reduction and the fallbacks.
 
         Returns:
             ``(safe action (7), σ per row, whether each row binds, outcome)``.
         """
-        bound, count, keep = self.action_bound, len(rows), self._keep
+        bound, keep = self.action_bound, self._keep
         if count == 1 and (keep or self._full) and max(map(abs, nominal[:6])) <= bound:
-            fast = self._project(nominal, rows[0])  # the common case in plain floats
+            fast = self._project(nominal, packed[:8].tolist())  # the common case in plain floats
             if fast is not None:
                 return fast
-        _, _, coefficients, constants, _, _, norms = zip(*rows)  # _Row fields
         free, rate = self._motion, self.max_virtual_rate
         # translational keep: if the kept rotation r makes the rows infeasible, the rotation becomes s·r, s ∈ [0, 1],
         # priced like the rotation it removes (the QP's second try)
         x, sigmas, status, used, solver, active, scaled, clipped, rotation, problem = solve_motion_rows(
-            pack_motion_rows(coefficients, constants, norms, nominal[:6]), count, free, keep, self._weight,
-            self._rotation_weight, bound, rate)
+            packed, count, free, keep, self._weight, self._rotation_weight, bound, rate)
         scale = x[free] if scaled else (1.0 if self._full or keep else 0.0)
         if status == "optimal":
             return (self._action(x, rotation, scale, nominal), sigmas, active,
@@ -649,10 +640,11 @@ class EllipsoidCBF:
         """No usable answer: zero translation and rotation, the gripper kept, every z keeps climbing."""
         return [0.0] * 6 + [nominal[6]], [0.0] * count, [False] * count, outcome
 
-    def _project(self, nominal: list[float], row: _Row) -> tuple | None:
-        """One row, nominal motion inside the box (full or keep mode): pass-through, or the weighted
-        projection onto the half-space when it stays in the box; ``None`` otherwise (then the general path)."""
-        coefficient, constant, norm = row.coefficient, row.constant, row.tangent_norm
+    def _project(self, nominal: list[float], row: list[float]) -> tuple | None:
+        """One row (its coefficients, constant and tangent norm), nominal motion inside the box (full or keep mode):
+        pass-through, or the weighted projection onto the half-space when it stays in the box; ``None`` otherwise
+        (then the general path)."""
+        coefficient, constant, norm = row[:6], row[6], row[7]
         residual = sum(map(mul, coefficient, nominal)) + constant  # map stops at the 6 motion entries
         if residual >= 0.0:
             return nominal[:], [0.0], [False], _PASSED
@@ -670,44 +662,95 @@ class EllipsoidCBF:
             return [x[0], x[1], x[2], x[3], x[4], x[5], nominal[6]]
         return [x[0], x[1], x[2], scale * rotation[0], scale * rotation[1], scale * rotation[2], nominal[6]]
 
-    def _obstacle_constants(self, obstacles: Sequence[Ellipsoid]) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
-        """(pⱼ, Q̄ⱼ² entries) per obstacle, recomputed only for list positions that hold a different object."""
+    def _obstacle_constants(self, obstacles: Sequence[Ellipsoid]) -> tuple[np.ndarray, np.ndarray]:
+        """(J, 3) centres pⱼ and (J, 6) Q̄ⱼ² entries, recomputed only when a list position holds a different object."""
         cached = self._constants
-        if len(cached) == len(obstacles) and all(map(is_, self._constant_sources, obstacles)):
+        if len(self._constant_sources) == len(obstacles) and all(map(is_, self._constant_sources, obstacles)):
             return cached
         for index, obstacle in enumerate(obstacles):
             if not isinstance(obstacle, Ellipsoid):
                 raise ValueError(f"obstacles[{index}] must be an Ellipsoid; got {type(obstacle).__name__}")
-        self._constants = [(tuple(obstacle.center.tolist()), shape_entries(obstacle)) for obstacle in obstacles]
+        count = len(obstacles)
+        self._constants = (np.array([obstacle.center for obstacle in obstacles]).reshape(count, 3),
+                           np.array([shape_entries(obstacle) for obstacle in obstacles]).reshape(count, 6))
         self._constant_sources = list(obstacles)
         return self._constants
 
 
-def _body_of(name: str, ellipsoid: Ellipsoid, lever: np.ndarray, twist_map: np.ndarray | None,
-             drift: np.ndarray | None) -> _Body:
-    """The plain-float form of a protected body that the rows are computed from."""
-    return _Body(
-        name,
-        tuple(ellipsoid.rotation.ravel().tolist()),
-        tuple((1.0 / ellipsoid.semi_axes).tolist()),
-        tuple(ellipsoid.center.tolist()),
-        tuple(lever.tolist()),
-        None if twist_map is None else tuple(map(tuple, twist_map.T.tolist())),  # columns of T
-        None if drift is None else tuple(drift.tolist()),
-    )
+_NO_BODIES = ProtectedBodies((), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.ones((0, 3)), np.zeros((0, 3)),
+                             np.zeros((0, 6, 6)), np.zeros((0, 6)))
+
+
+@numba.njit(cache=True)
+def _pair_rows(centers, rotations, inv_semi_axes, levers, twist_maps, drifts, obstacle_centers, obstacle_shapes,
+               body_rows, obstacle_rows, zs, action, alpha, margin, k, rate):
+    """Every row of a step in one compiled call: row i is (body ``body_rows[i]``, obstacle ``obstacle_rows[i]``).
+
+    ``zs[i]`` is the pair's virtual vector, or NaN for a new pair (then the unit vector from the body's centre
+    to the obstacle's, +x if they coincide). Returns the QP's input in the layout of
+    :func:`~aegis_gym.cbf.qp.solve_motion_rows` ([C (m × 6), β (m), ‖t‖ (m), action[:6]]: the coefficient g·T of
+    ξ = [action[0:3], rate·action[3:6]] in action units, β = g·d + α(h − margin) + k‖t‖²), and per row
+    [h, z (3), t = (I − zzᵀ)μ (3), ‖t‖].
+    """
+    count = body_rows.size
+    packed = np.empty(8 * count + 6)
+    rows = np.empty((count, 8))
+    gradient = np.empty(6)
+    for i in range(count):
+        body, obstacle = body_rows[i], obstacle_rows[i]
+        z0, z1, z2 = zs[i, 0], zs[i, 1], zs[i, 2]
+        if math.isnan(z0):
+            v0 = obstacle_centers[obstacle, 0] - centers[body, 0]
+            v1 = obstacle_centers[obstacle, 1] - centers[body, 1]
+            v2 = obstacle_centers[obstacle, 2] - centers[body, 2]
+            norm = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+            z0, z1, z2 = (v0 / norm, v1 / norm, v2 / norm) if norm > 0.0 else (1.0, 0.0, 0.0)
+        h, n0, n1, n2, k0, k1, k2, m0, m1, m2 = pair_terms(rotations[body], inv_semi_axes[body], centers[body],
+                                                           obstacle_centers[obstacle], obstacle_shapes[obstacle],
+                                                           (z0, z1, z2), levers[body])
+        gradient[0], gradient[1], gradient[2], gradient[3], gradient[4], gradient[5] = n0, n1, n2, k0, k1, k2  # g
+        constant = alpha * (h - margin)
+        for j in range(6):  # g·T, column by column
+            value = 0.0
+            for e in range(6):
+                value += gradient[e] * twist_maps[body, e, j]
+            packed[6 * i + j] = value * rate if j >= 3 else value
+        drift = 0.0
+        for e in range(6):
+            drift += gradient[e] * drifts[body, e]
+        constant += drift
+        mu_z = m0 * z0 + m1 * z1 + m2 * z2
+        t0, t1, t2 = m0 - mu_z * z0, m1 - mu_z * z1, m2 - mu_z * z2
+        tangent_sq = t0 * t0 + t1 * t1 + t2 * t2
+        packed[6 * count + i] = constant + k * tangent_sq
+        packed[7 * count + i] = math.sqrt(tangent_sq)
+        rows[i, 0], rows[i, 1], rows[i, 2], rows[i, 3] = h, z0, z1, z2
+        rows[i, 4], rows[i, 5], rows[i, 6], rows[i, 7] = t0, t1, t2, packed[7 * count + i]
+    packed[8 * count:] = action[:6]
+    return packed, rows
+
+
+@numba.njit(cache=True)
+def _advanced(rows, sigmas, dt, k):
+    """Each pair's next virtual vector, normalise(z + dt·(k + σ/‖t‖)·t) (its z where that is not finite or 0)."""
+    count = rows.shape[0]
+    z = np.empty((count, 3))
+    for i in range(count):
+        norm_t = rows[i, 7]
+        step = dt * (k + sigmas[i] / norm_t if norm_t > 0.0 else k)
+        z0, z1, z2 = rows[i, 1] + step * rows[i, 4], rows[i, 2] + step * rows[i, 5], rows[i, 3] + step * rows[i, 6]
+        norm = math.sqrt(z0 * z0 + z1 * z1 + z2 * z2)
+        if 0.0 < norm < math.inf:
+            z[i, 0], z[i, 1], z[i, 2] = z0 / norm, z1 / norm, z2 / norm
+        else:
+            z[i, 0], z[i, 1], z[i, 2] = rows[i, 1], rows[i, 2], rows[i, 3]
+    return z
 
 
 def _frozen(array: np.ndarray) -> np.ndarray:
     array = array.copy()
     array.setflags(write=False)
     return array
-
-
-def _unit(v: tuple[float, float, float]) -> tuple[float, float, float]:
-    norm = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    if not norm > 0.0:
-        return (1.0, 0.0, 0.0)
-    return (v[0] / norm, v[1] / norm, v[2] / norm)
 
 
 def _elapsed_us(start: float) -> float:

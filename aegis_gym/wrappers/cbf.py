@@ -8,7 +8,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from aegis_gym.cbf import EllipsoidCBF, FilterReport, ProtectedEllipsoid, barrier
+from aegis_gym.cbf import EllipsoidCBF, FilterReport, ProtectedBodies, barrier
 from aegis_gym.cbf.escape import StallEscape
 from aegis_gym.cbf.filter import ROTATION_RATE
 from aegis_gym.cbf.observer import TrackingObserver
@@ -167,12 +167,14 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if self.observer is not None:
             self.observer.reset()
         protected, _ = self._protected_bodies(position, every_slot=True)
-        pairs = np.array([[barrier(body.ellipsoid, obstacle, _initial_z(body.ellipsoid, obstacle)).h
-                           for obstacle in self._obstacles] for body in protected]).reshape(len(protected),
-                                                                                              len(self._obstacles))
-        h = pairs.min(axis=0) if len(protected) else np.full(len(self._obstacles), np.inf)
+        ellipsoids = [Ellipsoid.trusted(*fields) for fields in zip(protected.centers, protected.rotations,
+                                                                   protected.semi_axes)]
+        pairs = np.array([[barrier(ellipsoid, obstacle, _initial_z(ellipsoid, obstacle)).h
+                           for obstacle in self._obstacles] for ellipsoid in ellipsoids]).reshape(len(ellipsoids),
+                                                                                                  len(self._obstacles))
+        h = pairs.min(axis=0) if ellipsoids else np.full(len(self._obstacles), np.inf)
         report = FilterReport(h, float(h.min(initial=np.inf)), False, True, 0.0, 0.0, pair_h=pairs,
-                              protected=tuple(body.name for body in protected))
+                              protected=protected.names)
         info["cbf"] = self._record(np.zeros(7), np.zeros(7), report, active=False, intervened=False, escaping=False)
         return obs, info
 
@@ -232,7 +234,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return ellipsoids
 
     def _protected_bodies(self, ee_position: np.ndarray, *, every_slot: bool = False,
-                          disturbance: np.ndarray | None = None) -> tuple[list[ProtectedEllipsoid], np.ndarray | None]:
+                          disturbance: np.ndarray | None = None) -> tuple[ProtectedBodies, np.ndarray | None]:
         """The active protected slots near an obstacle (all active ones with ``every_slot``), with their
         levers, twist maps and drift, and the (bodies, obstacles) mask of the pairs that get rows
         (``None``: every pair). ``ee_position`` is the end-effector site now; ``disturbance`` (the
@@ -260,25 +262,27 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             far = active[:, None] & ~close
             if far.any():  # what the record reports for them: a lower bound of h, above near_distance
                 self._far_gaps = np.where(far, gaps, np.inf)
-        rows = np.flatnonzero(near).tolist()
+        rows = np.flatnonzero(near)
         slot_links = self._slot_links
-        near_links = {slot_links[row] for row in rows}
+        near_links = {slot_links[row] for row in rows.tolist()}
         links = tuple(link for link in self._links if link in near_links)
-        kinematics = scene.link_kinematics(links) if links else None
-        ee_position = np.asarray(ee_position, dtype=np.float64)
-        names, rotations, semi_axes = (slots[f"protected_{key}"] for key in ("names", "rotation", "semi_axes"))
-        bodies = []
-        for row in rows:
-            ellipsoid = Ellipsoid.trusted(centers[row], rotations[row], semi_axes[row])
-            link = slot_links[row]
-            if link is None:
-                bodies.append(ProtectedEllipsoid.trusted(names[row], ellipsoid, ellipsoid.center - ee_position, None,
-                                                         disturbance))
-                continue
-            index = links.index(link)
-            drift = kinematics.drift[index] if self.drift else None
-            lever = ellipsoid.center - kinematics.positions[index]
-            bodies.append(ProtectedEllipsoid.trusted(names[row], ellipsoid, lever, kinematics.twist_maps[index], drift))
+        centers = centers[rows]
+        origins = np.broadcast_to(np.asarray(ee_position, dtype=np.float64), centers.shape).copy()
+        twist_maps = np.broadcast_to(_IDENTITY_TWIST, (len(rows), 6, 6)).copy()
+        drifts = np.zeros((len(rows), 6))
+        if disturbance is not None:
+            drifts[:] = disturbance
+        if links:  # the slots on a link: its origin, twist map and drift instead of the EE site's
+            kinematics = scene.link_kinematics(links)
+            on_link = [(position, links.index(slot_links[row])) for position, row in enumerate(rows.tolist())
+                       if slot_links[row] is not None]
+            positions, indices = ([entry[k] for entry in on_link] for k in (0, 1))
+            origins[positions] = kinematics.positions[indices]
+            twist_maps[positions] = kinematics.twist_maps[indices]
+            drifts[positions] = kinematics.drift[indices] if self.drift else 0.0
+        names = slots["protected_names"]
+        bodies = ProtectedBodies(tuple([names[row] for row in rows.tolist()]), centers, slots["protected_rotation"][rows],
+                                 slots["protected_semi_axes"][rows], centers - origins, twist_maps, drifts)
         return bodies, pairs
 
     def _record(self, nominal: np.ndarray, safe: np.ndarray, report: FilterReport, *, active: bool, intervened: bool,
@@ -315,6 +319,9 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "disturbance": np.zeros(6) if disturbance is None else disturbance.copy(),
             "enforced": self.enforce,
         }
+
+
+_IDENTITY_TWIST = np.eye(6)
 
 
 def _initial_z(ee: Ellipsoid, obstacle: Ellipsoid) -> np.ndarray:
