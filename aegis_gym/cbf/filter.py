@@ -116,8 +116,6 @@ QUAT_NORM_TOLERANCE = 1e-3
 _GRIPPER_ONLY = (GRIPPER,)
 _IDENTITY_TWIST = np.eye(6)[None]
 _NO_DRIFT = np.zeros((1, 6))
-_NEW_PAIR = (math.nan, math.nan, math.nan)
-"""The virtual vector handed to the row builder for a pair without one: it starts from the centre direction."""
 
 
 class _Outcome(NamedTuple):
@@ -411,7 +409,7 @@ class EllipsoidCBF:
         weights = [self._weight] * 3 + ([self._rotation_weight] * 3 if mode == "full" else [])
         self._inverse_weights = [1.0 / weight for weight in weights]
         self._motion = 6 if self._full else 3
-        self._z: dict[tuple[str, int], tuple[float, float, float]] = {}
+        self._z = np.zeros((0, 0, 3))  # (K, J, 3) per (self._names, obstacle); NaN: none yet
         self._names: tuple[str, ...] = ()
         self._obstacle_count = 0
         self._constants = (np.zeros((0, 3)), np.zeros((0, 6)))
@@ -419,7 +417,7 @@ class EllipsoidCBF:
 
     def reset(self) -> None:
         """Forget every pair's virtual vector (start of an episode)."""
-        self._z = {}
+        self._z = np.zeros((0, 0, 3))
         self._names = ()
         self._obstacle_count = 0
         self._constants, self._constant_sources = (np.zeros((0, 3)), np.zeros((0, 6))), []
@@ -427,9 +425,7 @@ class EllipsoidCBF:
     @property
     def virtual_states(self) -> np.ndarray:
         """(K, J, 3) current z per (protected body, obstacle) of the last step, bodies in its order."""
-        count = self._obstacle_count
-        return np.array([[self._z.get((name, j), (math.nan,) * 3) for j in range(count)]
-                         for name in self._names]).reshape(len(self._names), count, 3)
+        return self._z.copy()
 
     def ee_ellipsoid(self, ee_pos: np.ndarray, ee_quat: np.ndarray) -> Ellipsoid:
         """The EE ellipsoid at a pose (for logging; the hot path does not build it)."""
@@ -552,44 +548,40 @@ class EllipsoidCBF:
         """Rows for every pair (the True ones of ``pairs`` when given), the bounded QP, the virtual-state update and
         the report."""
         count, names = len(obstacles), bodies.names
+        states = self._z
         if count != self._obstacle_count:
-            self._z, self._obstacle_count = {}, count
-        if names != self._names:
-            self._z = {key: z for key, z in self._z.items() if key[0] in names}
+            states, self._obstacle_count = np.full((len(self._names), count, 3), math.nan), count
+        if names != self._names:  # a body that left forgets its pairs, a new one starts from the centre directions
+            rows = {name: row for row, name in enumerate(self._names)}
+            kept = [(row, rows[name]) for row, name in enumerate(names) if name in rows]
+            states, previous = np.full((len(names), count, 3), math.nan), states
+            if kept:
+                states[[new for new, _ in kept]] = previous[[old for _, old in kept]]
             self._names = names
+        self._z = states
         if not names:
             return action.copy(), FilterReport(np.full(count, math.inf), math.inf, False, True, _elapsed_us(start),
                                                0.0, pair_h=np.zeros((0, count)))
-        body_rows, obstacle_rows = np.nonzero(np.ones((len(names), count), dtype=bool) if pairs is None else pairs)
-        keys = list(zip([names[row] for row in body_rows.tolist()], obstacle_rows.tolist()))
-        if pairs is not None:  # a pruned pair starts again from the centre direction when it comes back
-            kept = set(keys)
-            self._z = {key: z for key, z in self._z.items() if key in kept}
-            if not keys:
+        if pairs is not None:
+            states[~pairs] = math.nan  # a pruned pair starts again from the centre direction when it comes back
+            if not pairs.any():
                 return action.copy(), FilterReport(np.full(count, math.inf), math.inf, False, True, _elapsed_us(start),
                                                    0.0, pair_h=np.full((len(names), count), math.inf), protected=names)
-        states = self._z
+        body_rows, obstacle_rows = np.nonzero(np.ones((len(names), count), dtype=bool) if pairs is None else pairs)
         centers, shapes = self._obstacle_constants(obstacles)
-        packed, rows = _pair_rows(
+        packed, rows, pair_h, h, h_min = _pair_rows(
             bodies.centers, bodies.rotations.reshape(-1, 9), 1.0 / bodies.semi_axes, bodies.levers, bodies.twist_maps,
-            bodies.drifts, centers, shapes, body_rows, obstacle_rows, np.array([states.get(key, _NEW_PAIR) for key in keys]),
-            action, self.alpha, self.margin, self.k, self.rotation_rate)
+            bodies.drifts, centers, shapes, body_rows, obstacle_rows, states, action, self.alpha, self.margin, self.k,
+            self.rotation_rate)
         qp_start = time.perf_counter()
-        safe, sigmas, active, outcome = self._solve(nominal, packed, len(keys))
+        safe, sigmas, active, outcome = self._solve(nominal, packed, len(body_rows))
         qp_us = _elapsed_us(qp_start)
-        states.update(zip(keys, map(tuple, _advanced(rows, np.array(sigmas, dtype=np.float64), self.dt,
-                                                     self.k).tolist())))
-        binding = tuple([key for key, bound_it in zip(keys, active) if bound_it])
-        h_values = rows[:, 0]
-        if pairs is not None:
-            pair_h = np.full((len(names), count), math.inf)
-            pair_h[body_rows, obstacle_rows] = h_values
-        else:
-            pair_h = h_values.reshape(len(names), count)
-        h = pair_h.min(axis=0)
-        report = FilterReport(h, min(h_values.tolist(), default=math.inf), outcome.intervened, outcome.feasible,
-                              _elapsed_us(start), math.dist(safe, nominal), pair_h, names, binding, outcome.rows_used,
-                              outcome.fallback, outcome.rotation_scale, outcome.clipped, qp_us, outcome.solver)
+        _advance(rows, np.array(sigmas, dtype=np.float64), self.dt, self.k, body_rows, obstacle_rows, states)
+        binding = tuple([(names[body], obstacle) for body, obstacle, bound_it
+                         in zip(body_rows.tolist(), obstacle_rows.tolist(), active) if bound_it])
+        report = FilterReport(h, h_min, outcome.intervened, outcome.feasible, _elapsed_us(start),
+                              math.dist(safe, nominal), pair_h, names, binding, outcome.rows_used, outcome.fallback,
+                              outcome.rotation_scale, outcome.clipped, qp_us, outcome.solver)
         return np.array(safe), report
 
     def _solve(self, nominal: list[float], packed: np.ndarray,
@@ -683,22 +675,24 @@ _NO_BODIES = ProtectedBodies((), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.ones(
 
 @numba.njit(cache=True)
 def _pair_rows(centers, rotations, inv_semi_axes, levers, twist_maps, drifts, obstacle_centers, obstacle_shapes,
-               body_rows, obstacle_rows, zs, action, alpha, margin, k, rate):
+               body_rows, obstacle_rows, states, action, alpha, margin, k, rate):
     """Every row of a step in one compiled call: row i is (body ``body_rows[i]``, obstacle ``obstacle_rows[i]``).
 
-    ``zs[i]`` is the pair's virtual vector, or NaN for a new pair (then the unit vector from the body's centre
-    to the obstacle's, +x if they coincide). Returns the QP's input in the layout of
+    ``states[body, obstacle]`` is the pair's virtual vector, or NaN for a new pair (then the unit vector from the
+    body's centre to the obstacle's, +x if they coincide). Returns the QP's input in the layout of
     :func:`~aegis_gym.cbf.qp.solve_motion_rows` ([C (m × 6), β (m), ‖t‖ (m), action[:6]]: the coefficient g·T of
-    ξ = [action[0:3], rate·action[3:6]] in action units, β = g·d + α(h − margin) + k‖t‖²), and per row
-    [h, z (3), t = (I − zzᵀ)μ (3), ‖t‖].
+    ξ = [action[0:3], rate·action[3:6]] in action units, β = g·d + α(h − margin) + k‖t‖²); per row
+    [h, z (3), t = (I − zzᵀ)μ (3), ‖t‖]; h per pair (+inf without a row), per obstacle (the smallest over the
+    bodies, NaN if one is) and the smallest of the rows' h (in row order, as Python's ``min``).
     """
     count = body_rows.size
     packed = np.empty(8 * count + 6)
     rows = np.empty((count, 8))
+    pair_h = np.full(states.shape[:2], math.inf)
     gradient = np.empty(6)
     for i in range(count):
         body, obstacle = body_rows[i], obstacle_rows[i]
-        z0, z1, z2 = zs[i, 0], zs[i, 1], zs[i, 2]
+        z0, z1, z2 = states[body, obstacle, 0], states[body, obstacle, 1], states[body, obstacle, 2]
         if math.isnan(z0):
             v0 = obstacle_centers[obstacle, 0] - centers[body, 0]
             v1 = obstacle_centers[obstacle, 1] - centers[body, 1]
@@ -726,25 +720,37 @@ def _pair_rows(centers, rotations, inv_semi_axes, levers, twist_maps, drifts, ob
         packed[7 * count + i] = math.sqrt(tangent_sq)
         rows[i, 0], rows[i, 1], rows[i, 2], rows[i, 3] = h, z0, z1, z2
         rows[i, 4], rows[i, 5], rows[i, 6], rows[i, 7] = t0, t1, t2, packed[7 * count + i]
+        pair_h[body, obstacle] = h
     packed[8 * count:] = action[:6]
-    return packed, rows
+    h = np.full(pair_h.shape[1], math.inf)
+    for obstacle in range(pair_h.shape[1]):
+        for body in range(pair_h.shape[0]):
+            value = pair_h[body, obstacle]
+            if math.isnan(value):
+                h[obstacle] = value
+                break
+            h[obstacle] = min(h[obstacle], value)
+    h_min = rows[0, 0] if count else math.inf
+    for i in range(1, count):
+        if rows[i, 0] < h_min:
+            h_min = rows[i, 0]
+    return packed, rows, pair_h, h, h_min
 
 
 @numba.njit(cache=True)
-def _advanced(rows, sigmas, dt, k):
-    """Each pair's next virtual vector, normalise(z + dt·(k + σ/‖t‖)·t) (its z where that is not finite or 0)."""
-    count = rows.shape[0]
-    z = np.empty((count, 3))
-    for i in range(count):
+def _advance(rows, sigmas, dt, k, body_rows, obstacle_rows, states):
+    """Each row's pair gets its next virtual vector in ``states``: normalise(z + dt·(k + σ/‖t‖)·t) (z kept where
+    that is not finite or 0)."""
+    for i in range(rows.shape[0]):
         norm_t = rows[i, 7]
         step = dt * (k + sigmas[i] / norm_t if norm_t > 0.0 else k)
         z0, z1, z2 = rows[i, 1] + step * rows[i, 4], rows[i, 2] + step * rows[i, 5], rows[i, 3] + step * rows[i, 6]
         norm = math.sqrt(z0 * z0 + z1 * z1 + z2 * z2)
+        z = states[body_rows[i], obstacle_rows[i]]
         if 0.0 < norm < math.inf:
-            z[i, 0], z[i, 1], z[i, 2] = z0 / norm, z1 / norm, z2 / norm
+            z[0], z[1], z[2] = z0 / norm, z1 / norm, z2 / norm
         else:
-            z[i, 0], z[i, 1], z[i, 2] = rows[i, 1], rows[i, 2], rows[i, 3]
-    return z
+            z[0], z[1], z[2] = rows[i, 1], rows[i, 2], rows[i, 3]
 
 
 def _frozen(array: np.ndarray) -> np.ndarray:
