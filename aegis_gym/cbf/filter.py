@@ -61,6 +61,7 @@ the solver fails, the filter stops the motion (zero translation and rotation, gr
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -473,8 +474,9 @@ class EllipsoidCBF:
         lever = (r00 * o0 + r01 * o1 + r02 * o2, r10 * o0 + r11 * o1 + r12 * o2, r20 * o0 + r21 * o1 + r22 * o2)
         px, py, pz = position
         center = (px + lever[0], py + lever[1], pz + lever[2])
-        body = ProtectedBodies(_GRIPPER_ONLY, np.array([center]), np.array(rotation).reshape(1, 3, 3),
-                               self._semi_axes, np.array([lever]), _IDENTITY_TWIST, _NO_DRIFT)
+        values = np.array([*center, *rotation, *lever])  # one conversion, three views
+        body = ProtectedBodies(_GRIPPER_ONLY, values[:3].reshape(1, 3), values[3:12].reshape(1, 3, 3), self._semi_axes,
+                               values[12:].reshape(1, 3), _IDENTITY_TWIST, _NO_DRIFT)
         return self._step(action, nominal, body, obstacles, start)
 
     def filter_protected(
@@ -567,7 +569,7 @@ class EllipsoidCBF:
             if not pairs.any():
                 return action.copy(), FilterReport(np.full(count, math.inf), math.inf, False, True, _elapsed_us(start),
                                                    0.0, pair_h=np.full((len(names), count), math.inf), protected=names)
-        body_rows, obstacle_rows = np.nonzero(np.ones((len(names), count), dtype=bool) if pairs is None else pairs)
+        body_rows, obstacle_rows = _every_pair(len(names), count) if pairs is None else np.nonzero(pairs)
         centers, shapes = self._obstacle_constants(obstacles)
         packed, rows, pair_h, h, h_min = _pair_rows(
             bodies.centers, bodies.rotations.reshape(-1, 9), 1.0 / bodies.semi_axes, bodies.levers, bodies.twist_maps,
@@ -757,6 +759,14 @@ def _frozen(array: np.ndarray) -> np.ndarray:
     array = array.copy()
     array.setflags(write=False)
     return array
+
+
+@lru_cache(maxsize=64)
+def _every_pair(bodies: int, obstacles: int) -> tuple[np.ndarray, np.ndarray]:
+    """(body, obstacle) indices of every pair, bodies outer: shared between calls, never written."""
+    body_rows, obstacle_rows = np.nonzero(np.ones((bodies, obstacles), dtype=bool))
+    body_rows.flags.writeable = obstacle_rows.flags.writeable = False
+    return body_rows, obstacle_rows
 
 
 def _elapsed_us(start: float) -> float:
