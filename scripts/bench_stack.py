@@ -18,6 +18,7 @@ one (avoiding contacts is cheaper in the toy env than pushing obstacles). Prints
 paper's layer, docs/design.md; ≤ 0.05 for the whole-robot layer, issue 10; the toy env's bare step is
 far cheaper than a simulator's, so its ratio is large by construction); ``direct_ratio`` = median
 stack step / median bare step − 1. The layers include the collision monitor, which a bare run needs too.
+BLAS runs on one thread, as in the pipeline's episode processes (``--blas-threads`` to change it).
 """
 
 from __future__ import annotations
@@ -32,9 +33,11 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 import aegis_gym
 from aegis_gym.pipeline.build import safety_layers
+from aegis_gym.pipeline.episode import BLAS_THREADS
 
 # No observation cameras: the cheapest bare step (state only), so the ratio is the strictest. The
 # grounding renders its own depth frames once per episode through the scene interface.
@@ -167,6 +170,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--repeats", type=int, default=5, help="interleaved bare/stack rounds")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--safelibero", action="store_true", help="also SafeLIBERO spatial/0/II (needs the data pack)")
+    parser.add_argument("--blas-threads", type=int, default=BLAS_THREADS,
+                        help="BLAS threads (default: the pipeline's, aegis_gym.pipeline.episode.BLAS_THREADS)")
     args = parser.parse_args(argv)
     if args.steps < 1 or args.repeats < 1:
         parser.error("--steps and --repeats must be >= 1")
@@ -177,8 +182,10 @@ def main(argv: list[str] | None = None) -> dict:
         for name, layers in (("safelibero", STACK_LAYERS), ("safelibero_whole_robot", WHOLE_ROBOT_LAYERS)):
             benches[name] = (aegis_gym.SAFELIBERO_ID, SAFELIBERO_KWARGS, random_actions,
                              "uniform(-0.3, 0.3), gripper open", layers)
-    result: dict[str, Any] = {"target_overhead_ratio": 0.03, "target_overhead_ratio_whole_robot": 0.05}
-    with contextlib.redirect_stdout(sys.stderr):  # stdout carries only the JSON object
+    result: dict[str, Any] = {"target_overhead_ratio": 0.03, "target_overhead_ratio_whole_robot": 0.05,
+                              "blas_threads": args.blas_threads}
+    with contextlib.redirect_stdout(sys.stderr), threadpool_limits(args.blas_threads, user_api="blas"):
+        # stdout carries only the JSON object
         for name, (env_id, env_kwargs, make_actions, description, layers) in benches.items():
             actions = make_actions(args.steps, args.seed)
             result[name] = {**compare(env_id, env_kwargs, actions, args.seed, args.repeats, layers),

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from aegis_gym.envs.actions import clip_pose_action
 from aegis_gym.pipeline.build import build_env, build_policy
@@ -38,6 +39,9 @@ from aegis_gym.pipeline.video import VideoRecorder, video_support
 from aegis_gym.policies.base import Policy
 
 _MONITOR_HINT = "info has no 'collision' key: the CollisionMonitorWrapper must be the outermost wrapper"
+
+BLAS_THREADS = 1
+"""BLAS threads in a process that runs episodes (see :class:`EpisodeRunner`)."""
 
 
 def episode_seed(base_seed: int, item: EpisodeItem) -> int:
@@ -240,7 +244,12 @@ def _error_text(error: BaseException) -> str:
 class EpisodeRunner:
     """Runs episodes with one policy, keeping the current scenario's env for the next episode.
 
-    Used in the run's own process (``workers=1``) and in each worker process.
+    Used in the run's own process (``workers=1``) and in each worker process. It limits the
+    process's BLAS to one thread (:data:`BLAS_THREADS`) until :meth:`close`: a step makes dozens of tiny linear-algebra
+    calls (7×7 solves for the link Jacobians, 3×3 products), which a threaded BLAS only slows down,
+    and with one worker per core its threads fight the other workers: on 2 cores, with 2 workers
+    running, ``scene.link_kinematics`` took 124 µs median and 4.0 ms at the 90th percentile with
+    OpenBLAS's default threads, 108 µs and 0.25 ms with one.
 
     Args:
         settings: the run's settings.
@@ -248,6 +257,7 @@ class EpisodeRunner:
     """
 
     def __init__(self, settings: RunSettings, sampled: set[tuple[str, int]]) -> None:
+        self._blas = threadpool_limits(BLAS_THREADS, user_api="blas")  # until close()
         self.settings = settings
         self.sampled = sampled
         self.policy = build_policy(settings.policy)
@@ -293,3 +303,4 @@ class EpisodeRunner:
     def close(self) -> None:
         self._close_env()
         self.policy.close()
+        self._blas.restore_original_limits()
