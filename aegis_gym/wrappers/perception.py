@@ -738,6 +738,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 names.append(part)
                 twists.append("ee")
         self.protected_names, self.protected_twist = tuple(names), tuple(twists)
+        self._gripper_row = names.index("gripper#0") if self._gripper_parts is not None else None
         self._episode_semi_axes = self.ee_semi_axes
         self._fitted_at: int | None = None
         self._obstacles: list[tuple[str, str, Ellipsoid]] = []
@@ -820,7 +821,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             position, quat = scene.object_poses()[capture.frame]
         return _posed(self._carried_shape, np.asarray(position, dtype=np.float64), quat_to_matrix(quat))
 
-    def _protected(self, scene: Any, ee: Pose) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    def _protected(self, scene: Any, ee: Pose | None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """The protected slots at the current pose: active flags and (P, ...) centre/rotation/semi-axes arrays."""
         count = len(self.protected_names)
         active = np.zeros(count, dtype=bool)
@@ -841,22 +842,24 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             row += 1
         return active, {"center": center, "rotation": rotation, "semi_axes": semi_axes}
 
+    def _gripper_pose(self, scene: Any) -> Pose:
+        """The one gripper ellipsoid now: the collision-mesh MVEE or the paper's proxy, on the end effector."""
+        position, quat = scene.ee_pose()
+        if self._gripper_mesh is not None:
+            return _posed(self._gripper_mesh, np.asarray(position, dtype=np.float64), quat_to_matrix(quat))
+        paper = Ellipsoid.attached(position, quat, self._episode_semi_axes, self.ee_offset)
+        return paper.center, paper.rotation, paper.semi_axes
+
     def _write(self, info: dict[str, Any]) -> None:
         grounding = require_info(info, "grounding", "EllipsoidFitWrapper", "ObstacleGroundingWrapper")
         if grounding["updated_at_step"] != self._fitted_at:
             self._refit_obstacles()
             self._fitted_at = grounding["updated_at_step"]
         scene = self.env.unwrapped.scene
-        position, quat = scene.ee_pose()
-        if self._gripper_mesh is not None:
-            ee = _posed(self._gripper_mesh, np.asarray(position, dtype=np.float64), quat_to_matrix(quat))
-        else:
-            paper = Ellipsoid.attached(position, quat, self._episode_semi_axes, self.ee_offset)
-            ee = (paper.center, paper.rotation, paper.semi_axes)
+        ee = None if self._gripper_parts is not None else self._gripper_pose(scene)
         active, protected = self._protected(scene, ee)
-        if self._gripper_parts is not None:  # the gripper fields repeat its first part
-            first = self.protected_names.index("gripper#0")
-            ee = tuple(protected[key][first] for key in ("center", "rotation", "semi_axes"))
+        if ee is None:  # the gripper fields repeat its first part
+            ee = tuple(protected[key][self._gripper_row] for key in ("center", "rotation", "semi_axes"))
         info["ellipsoids"] = {
             "count": len(self._obstacles),
             **{key: array.copy() for key, array in self._obstacle_slots.items()},
