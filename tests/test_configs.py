@@ -59,12 +59,12 @@ def test_every_config_file_composes_and_resolves(group, option):
         assert hydra_node.launcher._target_.endswith(expected)
 
 
-def test_default_is_scripted_goal_task1_level_ii_three_episodes_without_filter():
+def test_default_is_scripted_spatial_task2_level_ii_three_episodes_without_filter():
     cfg = OmegaConf.to_container(_compose([]), resolve=True)
     assert "filter" not in cfg
     plan = plan_episodes(cfg["env"])
     assert [(i.scenario.suite, i.scenario.task, i.scenario.level, i.episode) for i in plan] == [
-        ("goal", 1, "II", 0), ("goal", 1, "II", 2), ("goal", 1, "II", 4)]
+        ("spatial", 2, "II", 0), ("spatial", 2, "II", 1), ("spatial", 2, "II", 4)]
     assert method_names(cfg) == {"policy": "scripted", "filter": "none", "perception": "none", "variant": ""}
     with_filter = OmegaConf.to_container(_compose(["+filter=aegis"]), resolve=True)
     assert method_names(with_filter) == {"policy": "scripted", "filter": "aegis", "perception": "oracle_seg",

@@ -19,3 +19,4 @@ fit:
 cbf:
   escape: {}                  # a policy blocked for 10 steps is steered up over the obstacle (StallEscape defaults)
   observer: {}                # the end effector's measured motion the last action does not explain is its drift
+  margin: 0.001               # 1 mm: the one-step lag of the observer after a sudden command (docs/design.md, "The tracking observer")

@@ -8,7 +8,7 @@ header: |-
          python run.py -m [group=a,b ...] [key=v1,v2 ...]        a multirun (one job per combination)
 footer: |-
   Examples:
-    python run.py                                       scripted expert, goal task 1 level II, 3 episodes
+    python run.py                                       scripted expert, spatial task 2 level II, 3 episodes
     python run.py +filter=aegis                         the same with the safety layer (the paper's: gripper only)
     python run.py +filter=aegis_wb                      the whole-robot layer: gripper, carried object, arm, pedestal
     python run.py env=toy policy=random env.episodes=0:20 workers=2
