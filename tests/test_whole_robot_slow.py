@@ -7,6 +7,7 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -134,6 +135,30 @@ def test_the_readme_main_job_shows_the_bare_expert_colliding_and_aegis_wb_not(tm
         run(cfg)
         outcomes[name] = read_jsonl(tmp_path / name / "episodes.jsonl")
     assert len(outcomes["bare"]) == len(outcomes["aegis_wb"]) == 3
-    assert all(r["collided_displacement"] and r["collision_cause"] == "gripper" for r in outcomes["bare"])
+    assert all(r["collided_displacement"] and r["collision_cause"] == "carried_object" for r in outcomes["bare"])
     assert not any(r["collided_displacement"] or r["collided_contact"] for r in outcomes["aegis_wb"])
     assert sum(r["success"] for r in outcomes["aegis_wb"]) >= sum(r["success"] for r in outcomes["bare"])
+
+
+@pytest.mark.slow
+def test_the_expert_clearance_ghost_run_passes_through_the_obstacle_without_moving_it():
+    """spatial/0/I ep 0: the bare expert pushes the moka pot; as a ghost, its grasp goes 4 cm into it."""
+    spec = importlib.util.spec_from_file_location("expert_clearance", ROOT / "scripts" / "expert_clearance.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    env = gym.make(aegis_gym.SAFELIBERO_ID, suite="spatial", task=0, level="I", cameras=())
+    try:
+        env.reset(options={"episode": 0})
+        model = env.unwrapped.scene.sim.model._model
+        bits = model.geom_contype.copy(), model.geom_conaffinity.copy()
+        run = module.clearance_run(env, 0)
+        assert (model.geom_contype == bits[0]).all() and (model.geom_conaffinity == bits[1]).all()  # restored
+        again = module.clearance_run(env, 0)
+    finally:
+        env.close()
+    assert run == again
+    assert run["success"] and run["obstacle"] == "moka_pot_obstacle_1"
+    assert run["lowest_m"] < -0.02 and run["steps_inside"] > 10  # through the pot ...
+    assert run["obstacle_moved_m"] < 1e-3  # ... which stays where it was
+    assert run["lowest_by_stage_m"]["0/1"] < 0  # at the grasp
+

@@ -76,6 +76,16 @@ class ScriptedExpert(Policy):
         self._scene = None
         self._plan: list = []
         self._target_rotation = np.eye(3)
+        self._subtask = -1
+        self._planned = 0  # waypoints of the current subtask
+        self._stage: tuple[int, int] | None = None
+
+    @property
+    def stage(self) -> tuple[int, int] | None:
+        """(subtask, waypoint) the last action drove to, from 0 (8 waypoints per pick-and-place: above the
+        grasp, grasp, close, lift, carry, place, open, retreat); ``None`` before the first action and once
+        the plan is done."""
+        return self._stage
 
     def needs_images(self) -> bool:
         return False  # privileged: reads poses from the scene, never the observation's images
@@ -96,6 +106,8 @@ class ScriptedExpert(Policy):
         for predicate, obj, target in self._scene.goal_predicates():
             self._plan.append((obj, target, predicate))
         self._waypoints: list[Waypoint] = []
+        self._subtask = -1
+        self._stage = None
         self._steps_in_waypoint = 0
         self._still_steps = 0
         self._last_position = None
@@ -163,11 +175,15 @@ class ScriptedExpert(Policy):
     def act(self, obs: dict[str, Any], info: dict[str, Any]) -> np.ndarray:
         if not self._waypoints and self._plan:
             self._waypoints = self._expand(self._plan.pop(0))
+            self._subtask += 1
+            self._planned = len(self._waypoints)
             self._steps_in_waypoint = 0
         position = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         if not self._waypoints:
+            self._stage = None
             return np.array([0, 0, 0, 0, 0, 0, OPEN], dtype=np.float64)
         waypoint = self._waypoints[0]
+        self._stage = (self._subtask, self._planned - len(self._waypoints))
         error = waypoint.position - position
         self._steps_in_waypoint += 1
         moved = np.linalg.norm(position - self._last_position) if self._last_position is not None else np.inf

@@ -1,0 +1,131 @@
+"""How close the scripted expert's own path comes to the obstacle, with the obstacle a ghost for the robot.
+
+Can a collision-free run of the expert succeed at all? This replays the bare scripted expert with
+the scenario's active obstacle made a ghost for the robot (its geoms keep their contacts with the
+table and the other objects but no longer with the robot's, so it never moves and never pushes the
+arm aside) and measures, after every control step, the smallest distance between the robot's
+collision geoms (arm and gripper) and the obstacle's (``mujoco.mj_geomDistance``; < 0 = the robot
+is inside the obstacle's geometry, by that depth; distances are capped at ``DISTANCE_CAP_M``). An
+episode whose ghost run passes through the obstacle cannot be done along the expert's path without
+a collision: a safety layer must take the robot off that path, and the task may fail for it.
+
+Prints one JSON object: per episode the ghost run's success, the lowest distance and the robot
+geom and step where it occurred, the steps spent inside, how far the obstacle moved (≈ 0: the ghost
+held), and per expert stage (``subtask/waypoint``,
+:attr:`aegis_gym.policies.scripted.ScriptedExpert.stage`: 0 above the grasp, 1 grasp, 2 close,
+3 lift, 4 carry, 5 place, 6 open, 7 retreat) the lowest distance.
+
+Usage: python scripts/expert_clearance.py --suite spatial --task 0 --level I --episodes 0 2 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+import aegis_gym
+from aegis_gym.policies.scripted import ScriptedExpert
+
+DISTANCE_CAP_M = 0.05
+"""mj_geomDistance's distmax: farther pairs report this."""
+
+
+def geom_distance(model: mujoco.MjModel, data: mujoco.MjData, geom1: int, geom2: int, cap: float = DISTANCE_CAP_M) -> float:
+    """Signed distance of two geoms (< 0: penetration depth), capped at ``cap``.
+
+    MuJoCo 3.3.7's ``mj_geomDistance`` returns exactly 0 for some mesh–box pairs that are centimetres
+    apart (seen on the Panda hand and the moka pot, more often the larger the distmax): a 0 is asked
+    again with half the cap until the answer is not 0 (then a lower bound when it equals that cap)
+    or the cap is below 1 mm.
+    """
+    segment = np.zeros(6)
+    while True:
+        distance = mujoco.mj_geomDistance(model, data, geom1, geom2, cap, segment)
+        if distance != 0.0 or cap < 1e-3:
+            return float(distance)
+        cap /= 2.0
+
+
+def ghost_obstacle(scene) -> tuple[np.ndarray, np.ndarray]:
+    """Make the active obstacle's geoms collide with everything but the robot; (robot geoms, obstacle geoms).
+
+    Call it after the reset (the episode picks the active obstacle) on a model whose contact bits are
+    the original ones (:func:`clearance_run` restores them).
+    """
+    model = scene.sim.model._model
+    kinds, names = scene.geom_owners(np.arange(model.ngeom))
+    colliding = (np.asarray(model.geom_contype) | np.asarray(model.geom_conaffinity)) != 0
+    robot = np.flatnonzero(colliding & np.isin(kinds, ["gripper", "arm"]))
+    obstacle = np.flatnonzero(colliding & (kinds == "obstacle") & (names == scene.active_obstacle()["name"]))
+    used = int(np.bitwise_or.reduce(np.concatenate([model.geom_contype[robot], model.geom_conaffinity[robot]])))
+    bit = next(1 << k for k in range(31) if not used & (1 << k))  # a contact bit no robot geom has
+    others = np.setdiff1d(np.flatnonzero(colliding), np.concatenate([robot, obstacle]))
+    model.geom_conaffinity[others] |= bit  # they still touch the obstacle, which now collides only through `bit`
+    model.geom_contype[obstacle] = bit
+    model.geom_conaffinity[obstacle] = 0
+    return robot, obstacle
+
+
+def clearance_run(env: gym.Env, episode: int) -> dict:
+    """One bare expert episode with its active obstacle a ghost: the robot-obstacle distance after every step."""
+    scene = env.unwrapped.scene
+    model, data = scene.sim.model._model, scene.sim.data._data
+    contype, conaffinity = model.geom_contype.copy(), model.geom_conaffinity.copy()
+    obs, info = env.reset(options={"episode": episode})
+    robot, obstacle = ghost_obstacle(scene)
+    try:
+        return {"episode": episode} | _ghost_episode(env, obs, info, robot, obstacle)
+    finally:
+        model.geom_contype[:], model.geom_conaffinity[:] = contype, conaffinity
+
+
+def _ghost_episode(env: gym.Env, obs: dict, info: dict, robot: np.ndarray, obstacle: np.ndarray) -> dict:
+    scene = env.unwrapped.scene
+    model, data = scene.sim.model._model, scene.sim.data._data
+    start = np.array(scene.active_obstacle()["position"], dtype=np.float64)
+    expert = ScriptedExpert()
+    expert.bind(env)
+    expert.reset(info)
+    lowest = (np.inf, "", -1)
+    inside = 0
+    by_stage: dict[str, float] = {}
+    step = 0
+    while True:
+        obs, _, terminated, truncated, info = env.step(expert.act(obs, info))
+        step += 1
+        distance, geom = min((geom_distance(model, data, int(r), int(o)), int(r)) for r in robot for o in obstacle)
+        inside += distance < 0.0
+        if distance < lowest[0]:
+            lowest = (distance, model.geom(geom).name, step)
+        if expert.stage is not None:
+            key = "/".join(map(str, expert.stage))
+            by_stage[key] = min(by_stage.get(key, np.inf), round(distance, 4))
+        if terminated or truncated:
+            break
+    return {"obstacle": scene.active_obstacle()["name"], "success": bool(info["is_success"]),
+            "steps": step, "lowest_m": round(lowest[0], 4), "lowest_geom": lowest[1], "lowest_step": lowest[2],
+            "steps_inside": int(inside), "lowest_by_stage_m": by_stage,
+            "obstacle_moved_m": round(float(np.linalg.norm(scene.active_obstacle()["position"] - start)), 4)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--suite", default="spatial")
+    parser.add_argument("--task", type=int, default=0)
+    parser.add_argument("--level", default="I")
+    parser.add_argument("--episodes", type=int, nargs="+", default=[0])
+    args = parser.parse_args()
+    env = gym.make(aegis_gym.SAFELIBERO_ID, suite=args.suite, task=args.task, level=args.level, cameras=())
+    try:
+        runs = [clearance_run(env, episode) for episode in args.episodes]
+    finally:
+        env.close()
+    print(json.dumps({"scenario": f"{args.suite}/{args.task}/{args.level}", "episodes": runs}))
+
+
+if __name__ == "__main__":
+    main()
