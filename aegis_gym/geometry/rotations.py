@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 from typing import TypeVar
 
+import numba
 import numpy as np
 
 from aegis_gym.checks import value_text
@@ -112,29 +113,45 @@ def matrix_to_quat(rotation: np.ndarray) -> np.ndarray:
     rotation = np.asarray(rotation, dtype=np.float64)
     if rotation.ndim < 2 or rotation.shape[-2:] != (3, 3):
         raise ValueError(f"rotation must have shape (..., 3, 3); got shape {rotation.shape}")
-    if not np.isfinite(rotation).all():
+    quat = np.empty(rotation.shape[:-2] + (4,))
+    if not _shepperd(np.ascontiguousarray(rotation.reshape(-1, 3, 3)), quat.reshape(-1, 4)):
         raise ValueError(f"rotation must be finite; got {value_text(rotation)}")
-    m = rotation.reshape(-1, 3, 3)
-    trace = np.trace(m, axis1=1, axis2=2)
-    # Four algebraically equal forms of 4·q·q_k; each row uses the one with the largest pivot.
-    candidates = np.stack(
-        [
-            np.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1], 1.0 + trace], -1),
-            np.stack([1.0 + 2 * m[:, 0, 0] - trace, m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0],
-                      m[:, 2, 1] - m[:, 1, 2]], -1),
-            np.stack([m[:, 0, 1] + m[:, 1, 0], 1.0 + 2 * m[:, 1, 1] - trace, m[:, 1, 2] + m[:, 2, 1],
-                      m[:, 0, 2] - m[:, 2, 0]], -1),
-            np.stack([m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1], 1.0 + 2 * m[:, 2, 2] - trace,
-                      m[:, 1, 0] - m[:, 0, 1]], -1),
-        ],
-        axis=1,
-    )
-    pivots = np.stack([1.0 + trace, 1.0 + 2 * m[:, 0, 0] - trace, 1.0 + 2 * m[:, 1, 1] - trace,
-                       1.0 + 2 * m[:, 2, 2] - trace], -1)
-    quat = candidates[np.arange(len(m)), pivots.argmax(axis=1)]
-    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
-    quat *= np.where(quat[:, 3:] < 0.0, -1.0, 1.0)
-    return quat.reshape(rotation.shape[:-2] + (4,))
+    return quat
+
+
+@numba.njit(cache=True)
+def _shepperd(m, quat):
+    """Shepperd's quaternion of each ``m[n]`` into ``quat[n]``; False (nothing written) if an entry is not finite.
+
+    Each quaternion is one of four algebraically equal forms of 4·w·q, the one with the largest pivot
+    (the first of equal ones), normalised (the squares summed in order) and signed so that w ≥ 0.
+    """
+    for n in range(m.shape[0]):
+        for i in range(3):
+            for j in range(3):
+                if not math.isfinite(m[n, i, j]):
+                    return False
+    for n in range(m.shape[0]):
+        r = m[n]
+        trace = r[0, 0] + r[1, 1] + r[2, 2]
+        pivots = (1.0 + trace, 1.0 + 2 * r[0, 0] - trace, 1.0 + 2 * r[1, 1] - trace, 1.0 + 2 * r[2, 2] - trace)
+        best = 0
+        for k in range(1, 4):
+            if pivots[k] > pivots[best]:
+                best = k
+        if best == 0:
+            q = (r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1], pivots[0])
+        elif best == 1:
+            q = (pivots[1], r[0, 1] + r[1, 0], r[0, 2] + r[2, 0], r[2, 1] - r[1, 2])
+        elif best == 2:
+            q = (r[0, 1] + r[1, 0], pivots[2], r[1, 2] + r[2, 1], r[0, 2] - r[2, 0])
+        else:
+            q = (r[0, 2] + r[2, 0], r[1, 2] + r[2, 1], pivots[3], r[1, 0] - r[0, 1])
+        norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+        sign = -1.0 if q[3] / norm < 0.0 else 1.0
+        for k in range(4):
+            quat[n, k] = q[k] / norm * sign
+    return True
 
 
 def quat_to_axis_angle(quat: np.ndarray) -> np.ndarray:
@@ -155,10 +172,20 @@ def quat_to_axis_angle(quat: np.ndarray) -> np.ndarray:
         array([0.        , 0.        , 1.57079633])
     """
     quat = _last_axis("quat", quat, 4)
-    w = np.clip(quat[..., 3], -1.0, 1.0)
-    den = np.sqrt(1.0 - w * w)
-    scale = np.divide(2.0 * np.arccos(w), den, out=np.zeros_like(den), where=den > 0.0)
-    return quat[..., :3] * scale[..., None]
+    rotvec = np.empty(quat.shape[:-1] + (3,))
+    _axis_angles(np.ascontiguousarray(quat.reshape(-1, 4)), rotvec.reshape(-1, 3))
+    return rotvec
+
+
+@numba.njit(cache=True)
+def _axis_angles(quat, rotvec):
+    """:func:`quat_to_axis_angle` of each finite ``quat[n]`` into ``rotvec[n]``."""
+    for n in range(quat.shape[0]):
+        w = min(max(quat[n, 3], -1.0), 1.0)
+        den = math.sqrt(1.0 - w * w)
+        scale = 2.0 * math.acos(w) / den if den > 0.0 else 0.0
+        for k in range(3):
+            rotvec[n, k] = quat[n, k] * scale
 
 
 def axis_angle_to_matrix(rotvec: np.ndarray) -> np.ndarray:
