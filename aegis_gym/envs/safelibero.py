@@ -590,6 +590,7 @@ class SafeLiberoScene:
             name: obj for name, obj in self._objects.items() if getattr(obj, "category_name", None) in categories
         }
         self._root_body = {name: model.body_name2id(obj.root_body) for name, obj in self._objects.items()}
+        self._root_bodies = np.array(list(self._root_body.values()), dtype=np.int64)
         body_root = np.asarray(raw_model.body_rootid)
         geom_root = body_root[np.asarray(raw_model.geom_bodyid)]
         robot = self.sim_env.robots[0]
@@ -706,11 +707,8 @@ class SafeLiberoScene:
 
     def object_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         data = self.sim.data
-        poses = {}
-        for name, body in self._root_body.items():
-            w, x, y, z = data.xquat[body]
-            poses[name] = (np.array(data.xpos[body], dtype=np.float64), np.array([x, y, z, w], dtype=np.float64))
-        return poses
+        positions, quats = data.xpos[self._root_bodies], data.xquat[self._root_bodies][:, [1, 2, 3, 0]]  # fresh copies
+        return dict(zip(self._root_body, zip(positions, quats)))
 
     def depth_to_metres(self, depth_buffer: np.ndarray) -> np.ndarray:
         """MuJoCo's normalised depth buffer → metres (robosuite's ``get_real_depth_map``)."""
