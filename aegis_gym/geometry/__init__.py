@@ -1,4 +1,4 @@
-"""Pure-numpy geometry: ellipsoids, minimum-volume enclosing ellipsoids, rotations (no simulator)."""
+"""Pure geometry (numpy, a few numba kernels): ellipsoids, minimum-volume enclosing ellipsoids, rotations (no simulator)."""
 
 from __future__ import annotations
 

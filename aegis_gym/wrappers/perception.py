@@ -19,7 +19,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -27,6 +27,7 @@ import numpy as np
 from aegis_gym.envs.scene import CameraFrame
 from aegis_gym.errors import StackError
 from aegis_gym.geometry import Ellipsoid, fit_mvee, fit_mvee_pieces, quat_to_matrix
+from aegis_gym.geometry.products import pose_in_frames
 from aegis_gym.geometry.gripper import EE_OFFSET, EE_SEMI_AXES, TALL_OBJECT_SEMI_AXES
 from aegis_gym.perception.clean import DEFAULT_EPS_SCALE, DEFAULT_KEEP_FRACTION, DEFAULT_MIN_POINTS, STAGES
 from aegis_gym.perception.grounding import GroundingDinoDetector, segmentation_mask
@@ -727,17 +728,23 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._gripper_parts = _BodySlots.fit(scene.gripper_part_points(), self.gripper_pieces, self.min_semi_axis)
         names: list[str] = []
         twists: list[str] = []
+        riders: list[tuple[_BodySlots, int]] = []  # the groups of slots posed by a robot body, with their first row
+        self._ee_parts: list[tuple[str, int]] = []  # (part, row) of the others: gripper proxy, carried object
         for part in protect:
             if part == "arm":
+                riders.append((self._arm, len(names)))
                 names += self._arm.names()
                 twists += list(self._arm.slot_bodies)
             elif part == "gripper" and self._gripper_parts is not None:
+                riders.append((self._gripper_parts, len(names)))
                 names += [f"gripper#{index}" for index in range(len(self._gripper_parts.slot_bodies))]
                 twists += ["ee"] * len(self._gripper_parts.slot_bodies)
             else:
+                self._ee_parts.append((part, len(names)))
                 names.append(part)
                 twists.append("ee")
         self.protected_names, self.protected_twist = tuple(names), tuple(twists)
+        self._riders = _Riders.join(riders, len(names))
         self._gripper_row = names.index("gripper#0") if self._gripper_parts is not None else None
         self._episode_semi_axes = self.ee_semi_axes
         self._fitted_at: int | None = None
@@ -823,23 +830,13 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _protected(self, scene: Any, ee: Pose | None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """The protected slots at the current pose: active flags and (P, ...) centre/rotation/semi-axes arrays."""
-        count = len(self.protected_names)
-        active = np.zeros(count, dtype=bool)
-        center, rotation, semi_axes = (np.full((count, *shape), np.nan) for shape in ((3,), (3, 3), (3,)))
-        row = 0
-        for part in self.protect:
-            slots = self._arm if part == "arm" else self._gripper_parts if part == "gripper" else None
-            if slots is not None:
-                rows = slice(row, row + len(slots.slot_bodies))
-                center[rows], rotation[rows], semi_axes[rows] = slots.posed(scene)
-                active[rows] = True
-                row += len(slots.slot_bodies)
-                continue
+        active, center, rotation, semi_axes = (array.copy() for array in self._riders.blank)
+        self._riders.pose(scene, center, rotation)
+        for part, row in self._ee_parts:
             pose = ee if part == "gripper" else self._carried_world(scene)
             if pose is not None:
                 center[row], rotation[row], semi_axes[row] = pose
                 active[row] = True
-            row += 1
         return active, {"center": center, "rotation": rotation, "semi_axes": semi_axes}
 
     def _gripper_pose(self, scene: Any) -> Pose:
@@ -878,11 +875,10 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
 @dataclass(frozen=True)
 class _BodySlots:
-    """Protected slots that ride on robot bodies: each body's pieces, fitted once in its frame, posed by the body."""
+    """Slots that ride on robot bodies: each body's pieces, fitted once in its frame (posed by :class:`_Riders`)."""
 
     bodies: tuple[str, ...]
     slot_bodies: tuple[str, ...]  # per slot, its body
-    of_slot: np.ndarray  # per slot, the index of its body in ``bodies``
     centers: np.ndarray  # (S, 3), (S, 3, 3), (S, 3): the pieces in their bodies' frames
     rotations: np.ndarray
     semi_axes: np.ndarray
@@ -896,7 +892,7 @@ class _BodySlots:
             fitted = fit_mvee_pieces(np.asarray(cloud, dtype=np.float64), pieces, min_semi_axis=min_semi_axis)
             shapes += fitted + fitted[-1:] * (pieces - len(fitted))
         bodies = tuple(points)
-        return cls(bodies, tuple(np.repeat(bodies, pieces).tolist()), np.repeat(np.arange(len(bodies)), pieces),
+        return cls(bodies, tuple(np.repeat(bodies, pieces).tolist()),
                    np.array([shape.center for shape in shapes]).reshape(-1, 3),
                    np.array([shape.rotation for shape in shapes]).reshape(-1, 3, 3),
                    np.array([shape.semi_axes for shape in shapes]).reshape(-1, 3), pieces)
@@ -906,14 +902,41 @@ class _BodySlots:
         return [f"{body}#{index % self.pieces}" if self.pieces > 1 else body
                 for index, body in enumerate(self.slot_bodies)]
 
-    def posed(self, scene: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(S, 3) centres, (S, 3, 3) rotations and (S, 3) semi-axes in the world now (``scene.link_poses``)."""
-        if not self.bodies:
-            return np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3))
-        positions, rotations = scene.link_poses(self.bodies)
-        positions, rotations = positions[self.of_slot], rotations[self.of_slot]
-        return (positions + np.einsum("nij,nj->ni", rotations, self.centers), rotations @ self.rotations,
-                self.semi_axes)
+
+class _Riders(NamedTuple):
+    """Every protected slot that rides on a robot body (gripper parts, arm links): posed together each step."""
+
+    bodies: tuple[str, ...]
+    rows: np.ndarray  # per slot, its row in the protected fields
+    of_slot: np.ndarray  # per slot, the index of its body in ``bodies``
+    centers: np.ndarray  # (S, 3), (S, 3, 3): the pieces in their bodies' frames
+    rotations: np.ndarray
+    blank: tuple[np.ndarray, ...]  # read-only protected fields before a step: these slots active, their semi-axes set
+
+    @classmethod
+    def join(cls, groups: Sequence[tuple[_BodySlots, int]], count: int) -> _Riders:
+        """The slots of ``(group, its first row)`` pairs, in that order, among ``count`` protected slots."""
+        bodies = tuple(dict.fromkeys(body for slots, _ in groups for body in slots.bodies))
+        rows = np.array([first + row for slots, first in groups for row in range(len(slots.slot_bodies))],
+                        dtype=np.int64)
+        of_slot = [bodies.index(body) for slots, _ in groups for body in slots.slot_bodies]
+        centers, rotations, semi_axes = (
+            np.concatenate([np.zeros((0, *shape)), *(getattr(slots, key) for slots, _ in groups)])
+            for key, shape in (("centers", (3,)), ("rotations", (3, 3)), ("semi_axes", (3,))))
+        active = np.zeros(count, dtype=bool)
+        active[rows] = True
+        blank = (active, *(np.full((count, *shape), np.nan) for shape in ((3,), (3, 3), (3,))))
+        blank[3][rows] = semi_axes
+        for array in blank:
+            array.flags.writeable = False
+        return cls(bodies, rows, np.array(of_slot, dtype=np.int64), centers, rotations, blank)
+
+    def pose(self, scene: Any, center: np.ndarray, rotation: np.ndarray) -> None:
+        """Write the slots' world centres and rotations now into their rows (one ``scene.link_poses`` call)."""
+        if self.bodies:
+            positions, rotations = scene.link_poses(self.bodies)
+            pose_in_frames(np.asarray(positions, dtype=np.float64), np.asarray(rotations, dtype=np.float64),
+                           self.of_slot, self.centers, self.rotations, self.rows, center, rotation)
 
 
 def _posed(shape: Ellipsoid, position: np.ndarray, rotation: np.ndarray) -> Pose:

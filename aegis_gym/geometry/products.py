@@ -1,0 +1,67 @@
+"""Small fixed-size products for compiled hot paths, summed in the order numpy sums them.
+
+A compiled loop (numba) replaces a handful of numpy calls on a per-step path, but a float sum
+depends on its order: these kernels add the terms as numpy did where the recorded results come
+from (numpy 1.26, OpenBLAS on x86-64), so the compiled path gives those values bit for bit. A
+3 × 3 matrix product is OpenBLAS's: one fused multiply-add per term, k ascending; the stacked
+matrix-vector ``np.einsum("nij,nj->ni")`` pairs its first and last terms, then adds the middle one.
+Elsewhere (another BLAS, a CPU without FMA) numpy's own sums differ from these in the last bits,
+as they differ between machines already.
+
+Example:
+    >>> turned = np.array([[[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]])  # a frame at x = 1, 90° about z
+    >>> centers, rotations = np.full((2, 3), np.nan), np.full((2, 3, 3), np.nan)
+    >>> one = np.zeros(1, dtype=np.int64)
+    >>> pose_in_frames(np.array([[1.0, 0.0, 0.0]]), turned, one, np.array([[0.1, 0.0, 0.0]]), np.eye(3)[None],
+    ...                one + 1, centers, rotations)
+    >>> centers.tolist()[1], bool((rotations[1] == turned[0]).all()), bool(np.isnan(centers[0]).all())
+    ([1.0, 0.1, 0.0], True, True)
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numba.core import types
+from numba.extending import intrinsic
+
+__all__ = ["fma", "pose_in_frames"]
+
+
+@intrinsic
+def fma(typingctx, a, b, c):
+    """a·b + c rounded once (LLVM's ``fma``), callable from compiled code only."""
+    signature = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, sig, args):
+        return builder.fma(*args)
+
+    return signature, codegen
+
+
+@numba.njit(cache=True, inline="always")
+def _matmul3(a, b, out):
+    """``out = a @ b`` for 3 × 3 matrices, OpenBLAS's sums."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = fma(a[i, 2], b[2, j], fma(a[i, 1], b[1, j], a[i, 0] * b[0, j]))
+
+
+@numba.njit(cache=True)
+def pose_in_frames(frame_positions, frame_rotations, frame_of, centers, rotations, rows, world_centers,
+                   world_rotations):
+    """Ellipsoids given in frames, placed in the world: centres p + R·c and rotations R·S of frame ``frame_of[n]``.
+
+    Args:
+        frame_positions, frame_rotations: (F, 3) and (F, 3, 3) world poses of the frames.
+        frame_of: (N,) int64, the frame each ellipsoid rides in.
+        centers, rotations: (N, 3) and (N, 3, 3), the ellipsoids in their frames (the semi-axes do not change).
+        rows: (N,) int64, the row of ``world_centers`` (M, 3) and ``world_rotations`` (M, 3, 3) each one is
+            written to; the other rows are left as they are.
+    """
+    for n in range(frame_of.size):
+        frame, row = frame_of[n], rows[n]
+        r, c = frame_rotations[frame], centers[n]
+        for i in range(3):
+            world_centers[row, i] = frame_positions[frame, i] + ((r[i, 0] * c[0] + r[i, 2] * c[2]) + r[i, 1] * c[1])
+        _matmul3(r, rotations[n], world_rotations[row])
