@@ -1,4 +1,4 @@
-"""Pure geometry (numpy, a few numba kernels): ellipsoids, minimum-volume enclosing ellipsoids, rotations (no simulator)."""
+"""Geometry, no simulator (numpy and a few numba kernels): ellipsoids, minimum-volume enclosing ellipsoids, rotations."""
 
 from __future__ import annotations
 
