@@ -33,6 +33,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import mujoco
+import numba
 import numpy as np
 
 __all__ = ["ArmKinematics", "LinkKinematics", "body_points", "geom_points", "held_object", "rigid_subtree_points"]
@@ -241,42 +242,60 @@ class ArmKinematics:
         mujoco.mj_jacSite(model, data, *halves[0], self.site)
         for (linear, angular), body in zip(halves[1:], self._body_ids):
             mujoco.mj_jacBody(model, data, linear, angular, body)
-        jacobians = self._jacobians.take(self.dofs, axis=2)
-        # BLAS sums in an order that depends on the operands' memory layout: the EE Jacobian in F order and the
-        # links' in C order give the products below bit for bit the values recorded with this model so far.
-        jacobian, link_jacobians = np.asfortranarray(jacobians[0]), jacobians[1:]
         mujoco.mj_fullM(model, self._full_mass, data.qM)
-        mass = self._full_mass[self._mass_rows, self._mass_cols]
-        # A joint at its limit does not move on (the elbow of a stretched Panda): the map uses the others.
-        position = data.qpos[self._qpos]
-        free = (position > self._free_above) & (position < self._free_below)
-        if not free.all():
-            mass, used_jacobian, used_links = mass[np.ix_(free, free)], jacobian[:, free], link_jacobians[:, :, free]
-        else:
-            used_jacobian, used_links = jacobian, link_jacobians
-        inverse_mass_jt = np.linalg.solve(mass, used_jacobian.T)  # M⁻¹Jᵀ, (n, 6)
-        operational = used_jacobian @ inverse_mass_jt  # J M⁻¹ Jᵀ (6, 6), symmetric
-        # T_L = J_L M⁻¹Jᵀ (J M⁻¹ Jᵀ)⁺ for all links at once; the pseudo-inverse (as OSC_POSE uses) keeps
-        # singular configurations (and arms with fewer than 6 joints) finite.
-        twist_maps = used_links @ inverse_mass_jt @ _symmetric_pinv(operational)
-        joint_velocity = data.qvel[self.dofs]
-        ee_twist = jacobian @ joint_velocity
+        twist_maps, drift, ee_twist = _twist_maps(self._jacobians, self._full_mass, data.qpos, data.qvel, self.dofs,
+                                                  self._qpos, self._free_above, self._free_below)
         positions, rotations = self.poses()
-        return LinkKinematics(
-            names=self.names,
-            positions=positions,
-            rotations=rotations,
-            twist_maps=twist_maps,
-            drift=link_jacobians @ joint_velocity - twist_maps @ ee_twist,
-            ee_twist=ee_twist,
-        )
+        return LinkKinematics(names=self.names, positions=positions, rotations=rotations, twist_maps=twist_maps,
+                              drift=drift, ee_twist=ee_twist)
 
 
-def _symmetric_pinv(matrix: np.ndarray, rcond: float = 1e-10) -> np.ndarray:
-    """Pseudo-inverse of a symmetric positive semi-definite matrix (eigenvalues below rcond·max dropped)."""
-    values, vectors = np.linalg.eigh(matrix)
-    keep = values > rcond * values[-1]
-    return (vectors[:, keep] / values[keep]) @ vectors[:, keep].T
+@numba.njit(cache=True)
+def _twist_maps(jacobians, full_mass, qpos, qvel, dofs, qpos_index, free_above, free_below, rcond=1e-10):
+    """T_L = J_L M⁻¹Jᵀ (J M⁻¹ Jᵀ)⁺, d_L = J_L q̇ − T_L J q̇ and J q̇ for all links at once (the module docstring).
+
+    ``jacobians``: row 0 the EE site's 6×nv Jacobian, row 1 + i link i's; ``full_mass``: the nv × nv inertia;
+    ``dofs``, ``qpos_index``: the arm joints' columns and positions. A joint at its limit does not move on (the
+    elbow of a stretched Panda): the map uses the others. The pseudo-inverse (as OSC_POSE uses) keeps singular
+    configurations (and arms with fewer than 6 joints) finite: eigenvalues below ``rcond``·max are dropped.
+
+    BLAS sums in an order that can depend on the operands' memory layout: the EE Jacobian in F order and the
+    links' in C order, as in the numpy form this replaced, give bit for bit the values recorded with this model
+    so far (numba's BLAS and LAPACK are OpenBLAS too).
+    """
+    links, count = jacobians.shape[0] - 1, dofs.size
+    arm = np.empty((links + 1, 6, count))
+    for body in range(links + 1):
+        for row in range(6):
+            for column in range(count):
+                arm[body, row, column] = jacobians[body, row, dofs[column]]
+    jacobian, link_jacobians = np.asfortranarray(arm[0]), arm[1:]
+    free = np.nonzero((qpos[qpos_index] > free_above) & (qpos[qpos_index] < free_below))[0]
+    used = free.size
+    mass = np.empty((used, used))
+    used_jacobian = np.empty((used, 6)).T  # F order
+    used_links = np.empty((links, 6, used))
+    for i in range(used):
+        for j in range(used):
+            mass[i, j] = full_mass[dofs[free[i]], dofs[free[j]]]
+        used_jacobian[:, i] = jacobian[:, free[i]]
+        used_links[:, :, i] = link_jacobians[:, :, free[i]]
+    inverse_mass_jt = np.ascontiguousarray(np.linalg.solve(mass, used_jacobian.T))  # M⁻¹Jᵀ, (n, 6)
+    operational = used_jacobian @ inverse_mass_jt  # J M⁻¹ Jᵀ (6, 6), symmetric positive semi-definite
+    values, vectors = np.linalg.eigh(operational)
+    kept = np.nonzero(values > rcond * values[-1])[0]
+    basis = np.empty((6, kept.size))
+    for k in range(kept.size):
+        basis[:, k] = vectors[:, kept[k]]
+    pseudo_inverse = (basis / values[kept]) @ basis.T
+    joint_velocity = qvel[dofs]
+    ee_twist = jacobian @ joint_velocity
+    twist_maps = np.empty((links, 6, 6))
+    drift = np.empty((links, 6))
+    for link in range(links):
+        twist_maps[link] = (used_links[link] @ inverse_mass_jt) @ pseudo_inverse
+        drift[link] = link_jacobians[link] @ joint_velocity - twist_maps[link] @ ee_twist
+    return twist_maps, drift, ee_twist
 
 
 def _named_id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str, label: str) -> int:
