@@ -6,6 +6,7 @@ import math
 from typing import Any
 
 import gymnasium as gym
+import numba
 import numpy as np
 
 from aegis_gym.cbf import EllipsoidCBF, FilterReport, ProtectedBodies, barrier
@@ -151,7 +152,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._slot_names: tuple[str, ...] = ()
         self._slot_twists: tuple[str, ...] = ()
         self._slot_rows: dict[str, int] = {}
-        self._slot_links: tuple[str | None, ...] = ()
+        self._slot_links = np.zeros(0, dtype=np.int64)  # per slot, its link's index in ``_links``; -1 on the EE
         self._links: tuple[str, ...] = ()
         self._intervention_count = 0
 
@@ -229,8 +230,9 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if names != self._slot_names or twists != self._slot_twists:  # fixed by the fit layer: set up once
             self._slot_names, self._slot_twists = tuple(names), tuple(twists)
             self._slot_rows = {name: row for row, name in enumerate(self._slot_names)}
-            self._slot_links = tuple(None if twist == EE_TWIST else twist for twist in self._slot_twists)
-            self._links = tuple(dict.fromkeys(link for link in self._slot_links if link is not None))
+            self._links = tuple(dict.fromkeys(twist for twist in self._slot_twists if twist != EE_TWIST))
+            self._slot_links = np.array([-1 if twist == EE_TWIST else self._links.index(twist)
+                                         for twist in self._slot_twists], dtype=np.int64)
         return ellipsoids
 
     def _protected_bodies(self, ee_position: np.ndarray, *, every_slot: bool = False,
@@ -246,57 +248,32 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         comes closer. Only the links with a near slot get their Jacobians computed (none at all
         when no link is near).
         """
-        scene = self.env.unwrapped.scene
         slots = self._protected
-        centers, active = slots["protected_center"], slots["protected_active"]
-        near = active.copy()
-        self._far_gaps = None
-        pairs = None
-        if self._obstacles and self.near_distance is not None and not every_slot:
-            gaps = np.linalg.norm(centers[:, None, :] - self._obstacle_centers[None], axis=2)
-            # an inactive slot's NaN semi-axes count as 0 (its NaN centre keeps its gaps NaN: never close)
-            gaps -= np.fmax.reduce(slots["protected_semi_axes"], axis=1, initial=0.0)[:, None] + self._reach[None]
-            close = (gaps <= self.near_distance) & near[:, None]
-            near &= close.any(axis=1)
-            pairs = close[near]
-            far = active[:, None] & ~close
-            if far.any():  # what the record reports for them: a lower bound of h, above near_distance
-                self._far_gaps = np.where(far, gaps, np.inf)
+        prune = bool(self._obstacles) and self.near_distance is not None and not every_slot
+        near, close, far_gaps, any_far, on_link = _near_slots(
+            slots["protected_center"], slots["protected_semi_axes"], slots["protected_active"], self._obstacle_centers,
+            self._reach, self.near_distance if prune else math.inf, prune, self._slot_links, len(self._links))
+        self._far_gaps = far_gaps if any_far else None  # what the record reports for them: a lower bound of h
         rows = np.flatnonzero(near)
-        slot_links = self._slot_links
-        near_links = {slot_links[row] for row in rows.tolist()}
-        links = tuple(link for link in self._links if link in near_links)
-        centers = centers[rows]
-        origins = np.broadcast_to(np.asarray(ee_position, dtype=np.float64), centers.shape).copy()
-        twist_maps = np.broadcast_to(_IDENTITY_TWIST, (len(rows), 6, 6)).copy()
-        drifts = np.zeros((len(rows), 6))
-        if disturbance is not None:
-            drifts[:] = disturbance
-        if links:  # the slots on a link: its origin, twist map and drift instead of the EE site's
-            kinematics = scene.link_kinematics(links)
-            on_link = [(position, links.index(slot_links[row])) for position, row in enumerate(rows.tolist())
-                       if slot_links[row] is not None]
-            positions, indices = ([entry[k] for entry in on_link] for k in (0, 1))
-            origins[positions] = kinematics.positions[indices]
-            twist_maps[positions] = kinematics.twist_maps[indices]
-            drifts[positions] = kinematics.drift[indices] if self.drift else 0.0
+        links = tuple(link for link, kinematics_row in zip(self._links, on_link.tolist()) if kinematics_row >= 0)
+        link_arrays = _NO_LINKS
+        if links:
+            kinematics = self.env.unwrapped.scene.link_kinematics(links)
+            link_arrays = tuple(np.asarray(array, dtype=np.float64)
+                                for array in (kinematics.positions, kinematics.twist_maps, kinematics.drift))
+        arrays = _rows_bodies(rows, self._slot_links, on_link, slots["protected_center"], slots["protected_rotation"],
+                              slots["protected_semi_axes"], np.asarray(ee_position, dtype=np.float64),
+                              _NO_TWIST if disturbance is None else disturbance, *link_arrays, self.drift)
         names = slots["protected_names"]
-        bodies = ProtectedBodies(tuple([names[row] for row in rows.tolist()]), centers, slots["protected_rotation"][rows],
-                                 slots["protected_semi_axes"][rows], centers - origins, twist_maps, drifts)
-        return bodies, pairs
+        return ProtectedBodies(tuple([names[row] for row in rows.tolist()]), *arrays), close[rows] if prune else None
 
     def _record(self, nominal: np.ndarray, safe: np.ndarray, report: FilterReport, *, active: bool, intervened: bool,
                 escaping: bool, disturbance: np.ndarray | None = None) -> dict[str, Any]:
-        h = np.full(self._slots, np.inf)
-        h[: len(report.h)] = report.h
-        pairs = np.full((len(self._slot_names), self._slots), np.inf)
-        rows = [self._slot_rows[name] for name in report.protected]
-        if rows and report.pair_h.size:
-            pairs[rows, : report.pair_h.shape[1]] = report.pair_h
-        if self._far_gaps is not None:  # pairs beyond near_distance: their distance's lower bound
-            gaps = self._far_gaps
-            pairs[:, : gaps.shape[1]] = np.minimum(pairs[:, : gaps.shape[1]], gaps)
-            h[: gaps.shape[1]] = np.minimum(h[: gaps.shape[1]], gaps.min(axis=0))
+        """``info["cbf"]``; ``nominal`` and ``disturbance`` are fresh arrays nothing else keeps."""
+        rows = np.array([self._slot_rows[name] for name in report.protected], dtype=np.int64)
+        far = self._far_gaps  # pairs beyond near_distance: their distance's lower bound
+        h, pairs = _recorded_h(self._slots, len(self._slot_names), np.asarray(report.h, dtype=np.float64), rows,
+                               np.asarray(report.pair_h, dtype=np.float64), _NO_GAPS if far is None else far)
         safe_action = np.array(safe, dtype=np.float64)
         correction = safe_action - nominal
         return {
@@ -308,7 +285,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "feasible": bool(report.feasible),
             "fallback": str(report.fallback),
             "rows_used": int(report.rows_used),
-            "nominal_action": nominal.copy(),
+            "nominal_action": nominal,
             "safe_action": safe_action,
             "correction_norm": math.sqrt(correction.dot(correction)),  # np.linalg.norm's own sum, without its checks
             "solve_us": float(report.solve_us),
@@ -316,12 +293,112 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "intervention_count": self._intervention_count,
             "escaping": escaping,
             "escape_count": self.escape.count if self.escape is not None else 0,
-            "disturbance": np.zeros(6) if disturbance is None else disturbance.copy(),
+            "disturbance": _NO_TWIST.copy() if disturbance is None else disturbance,
             "enforced": self.enforce,
         }
 
 
-_IDENTITY_TWIST = np.eye(6)
+# never written: inputs of the kernels below (writable, so that they share the compiled code of the other inputs)
+_NO_TWIST = np.zeros(6)
+_NO_LINKS = (np.zeros((0, 3)), np.zeros((0, 6, 6)), np.zeros((0, 6)))
+_NO_GAPS = np.zeros((0, 0))
+
+
+@numba.njit(cache=True)
+def _near_slots(centers, semi_axes, active, obstacle_centers, reach, near_distance, prune, slot_links, link_count):
+    """Which protected slots get rows (:meth:`CBFActionWrapper._protected_bodies`), in one compiled call.
+
+    Returns ``near`` (P,): the active slots, with ``prune`` only those with a pair whose gap (centre distance
+    minus both largest semi-axes) is at most ``near_distance``; ``close`` (P, J): those pairs; ``far_gaps`` (P, J):
+    the gap of every other active pair, +inf elsewhere, and whether there is one; ``on_link`` (L,): per link, its
+    row among the links with a near slot (in link order), -1 without one.
+    """
+    count, obstacles = centers.shape[0], obstacle_centers.shape[0]
+    near = active.copy()
+    close = np.zeros((count, obstacles), dtype=np.bool_)
+    far_gaps = np.full((count, obstacles), math.inf)
+    any_far = False
+    if prune:
+        for slot in range(count):
+            largest = 0.0  # an inactive slot's NaN semi-axes count as 0 (its NaN centre keeps its gaps NaN: never close)
+            for axis in range(3):
+                if semi_axes[slot, axis] > largest:
+                    largest = semi_axes[slot, axis]
+            near_pair = False
+            for obstacle in range(obstacles):
+                d0 = centers[slot, 0] - obstacle_centers[obstacle, 0]
+                d1 = centers[slot, 1] - obstacle_centers[obstacle, 1]
+                d2 = centers[slot, 2] - obstacle_centers[obstacle, 2]
+                gap = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) - (largest + reach[obstacle])
+                is_close = gap <= near_distance and active[slot]
+                close[slot, obstacle] = is_close
+                near_pair |= is_close
+                if active[slot] and not is_close:
+                    far_gaps[slot, obstacle] = gap
+                    any_far = True
+            near[slot] = near_pair
+    on_link = np.full(link_count, -1)
+    for slot in range(count):
+        if near[slot] and slot_links[slot] >= 0:
+            on_link[slot_links[slot]] = 0
+    used = 0
+    for link in range(link_count):
+        if on_link[link] == 0:
+            on_link[link] = used
+            used += 1
+    return near, close, far_gaps, any_far, on_link
+
+
+@numba.njit(cache=True)
+def _rows_bodies(rows, slot_links, on_link, centers, rotations, semi_axes, ee_position, disturbance, link_positions,
+                 link_twist_maps, link_drift, drift):
+    """The :class:`ProtectedBodies` arrays of slots ``rows``: a slot on the end effector moves with its twist (the
+    identity map, lever from the EE site, ``disturbance`` as drift), one on a link with the link's row of the
+    ``link_*`` kinematics (``on_link``; its drift only with ``drift``)."""
+    count = rows.size
+    body_centers, body_rotations, body_semi_axes = np.empty((count, 3)), np.empty((count, 3, 3)), np.empty((count, 3))
+    levers, twist_maps, drifts = np.empty((count, 3)), np.zeros((count, 6, 6)), np.zeros((count, 6))
+    for body in range(count):
+        row, link = rows[body], slot_links[rows[body]]
+        body_centers[body], body_rotations[body], body_semi_axes[body] = centers[row], rotations[row], semi_axes[row]
+        if link >= 0:
+            kinematics = on_link[link]
+            for axis in range(3):
+                levers[body, axis] = centers[row, axis] - link_positions[kinematics, axis]
+            twist_maps[body] = link_twist_maps[kinematics]
+            if drift:
+                drifts[body] = link_drift[kinematics]
+        else:
+            for axis in range(3):
+                levers[body, axis] = centers[row, axis] - ee_position[axis]
+            for axis in range(6):
+                twist_maps[body, axis, axis] = 1.0
+            drifts[body] = disturbance
+    return body_centers, body_rotations, body_semi_axes, levers, twist_maps, drifts
+
+
+@numba.njit(cache=True)
+def _recorded_h(slots, protected, report_h, rows, pair_h, far_gaps):
+    """``h`` (M,) and ``h_pairs`` (P, M) of the record: the filter's values (its pair rows are slots ``rows``), +inf
+    elsewhere, lowered to the ``far_gaps`` (P, J) of the pruned pairs (numpy's NaN-propagating minimum)."""
+    h = np.full(slots, math.inf)
+    h[:report_h.size] = report_h
+    pairs = np.full((protected, slots), math.inf)
+    if pair_h.size:
+        for body in range(rows.size):
+            pairs[rows[body], :pair_h.shape[1]] = pair_h[body]
+    for obstacle in range(far_gaps.shape[1]):
+        lowest = far_gaps[0, obstacle]
+        for slot in range(protected):
+            pairs[slot, obstacle] = _minimum(pairs[slot, obstacle], far_gaps[slot, obstacle])
+            lowest = _minimum(lowest, far_gaps[slot, obstacle])
+        h[obstacle] = _minimum(h[obstacle], lowest)
+    return h, pairs
+
+
+@numba.njit(cache=True, inline="always")
+def _minimum(a, b):
+    return a if a < b or a != a else b
 
 
 def _initial_z(ee: Ellipsoid, obstacle: Ellipsoid) -> np.ndarray:
