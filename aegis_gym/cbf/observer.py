@@ -35,10 +35,17 @@ Example:
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from aegis_gym.checks import finite_array, positive_float
-from aegis_gym.geometry.rotations import matrix_to_quat, quat_to_axis_angle, quat_to_matrix
+from aegis_gym.geometry.products import matmul3
+from aegis_gym.geometry.rotations import (
+    matrix_entries_to_quat,
+    quat_entries_to_axis_angle,
+    quat_entries_to_matrix,
+    quat_to_matrix,
+)
 
 __all__ = ["TRACKING_RATIO", "TrackingObserver"]
 
@@ -77,16 +84,46 @@ class TrackingObserver:
             quat_xyzw: (4,) its orientation now.
         """
         position = finite_array("position", position, (3,))
-        rotation = quat_to_matrix(finite_array("quat_xyzw", quat_xyzw, (4,)))
+        quat = finite_array("quat_xyzw", quat_xyzw, (4,))
         previous, action = self._pose, self._action
+        known = previous is not None and action is not None
+        rotation, unexplained, nonzero = _unexplained_twist(
+            position, quat, *(previous if known else (position, _NO_ROTATION)), action if known else _NO_MOTION, known,
+            self.dt, self.rotation_rate, self.tracking_ratio)
+        if not nonzero:
+            quat_to_matrix(quat)  # raises its error for a zero quaternion
         self._pose, self._action = (position, rotation), None
-        if previous is None or action is None:
-            return None
-        velocity = (position - previous[0]) / self.dt
-        angular = quat_to_axis_angle(matrix_to_quat(rotation @ previous[1].T)) / self.dt
-        measured = np.concatenate([velocity, angular]) / self.tracking_ratio
-        return measured - np.concatenate([action[:3], self.rotation_rate * action[3:6]])
+        return unexplained if known else None
 
     def applied(self, action: np.ndarray) -> None:
         """Record the action sent to the robot this step (its first six entries: the motion)."""
         self._action = finite_array("action", action, (7,))[:6].copy()
+
+
+_NO_ROTATION = np.eye(3)
+_NO_MOTION = np.zeros(6)
+
+
+@numba.njit(cache=True)
+def _unexplained_twist(position, quat, previous_position, previous_rotation, action, known, dt, rotation_rate,
+                       tracking_ratio):
+    """The rotation matrix of ``quat`` and, when the previous pose and action are ``known``, ŵ (zeros otherwise), in
+    one compiled call: the operations of ``quat_to_matrix``, ``matrix_to_quat`` and ``quat_to_axis_angle`` on the
+    mean twist of the step; False instead of the rotation's validity for a zero quaternion."""
+    rotation, unexplained = np.empty((3, 3)), np.zeros(6)
+    x, y, z, w = quat[0], quat[1], quat[2], quat[3]
+    norm_sq = x * x + y * y + z * z + w * w
+    if norm_sq < 1e-12:
+        return rotation, unexplained, False
+    entries = quat_entries_to_matrix(x, y, z, w, norm_sq)
+    for k in range(9):
+        rotation[k // 3, k % 3] = entries[k]
+    if known:
+        relative = np.empty((3, 3))
+        matmul3(rotation, previous_rotation.T, relative)
+        qx, qy, qz, qw = matrix_entries_to_quat(relative)
+        angular = quat_entries_to_axis_angle(qx, qy, qz, qw)
+        for axis in range(3):
+            unexplained[axis] = (position[axis] - previous_position[axis]) / dt / tracking_ratio - action[axis]
+            unexplained[3 + axis] = angular[axis] / dt / tracking_ratio - rotation_rate * action[3 + axis]
+    return rotation, unexplained, True

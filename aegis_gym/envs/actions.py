@@ -11,6 +11,7 @@ raises ``ValueError``.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -53,9 +54,10 @@ def clip_pose_action(action) -> ClippedAction:
         raise ValueError(f"action must be a numeric array of shape (7,), got {action!r}") from exc
     if array.shape != ACTION_SHAPE:
         raise ValueError(f"action must have shape (7,), got {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"action must be finite, got {array.tolist()}")
-    overshoot = float(np.max(np.abs(array))) - ACTION_HIGH
+    values = array.tolist()  # seven plain floats: cheaper than numpy's reductions on the per-step path
+    if not math.isfinite(sum(values)) and not np.all(np.isfinite(array)):  # the sum can overflow: then look closer
+        raise ValueError(f"action must be finite, got {values}")
+    overshoot = max(map(abs, values)) - ACTION_HIGH
     if overshoot <= 0.0:
         return ClippedAction(array, 0.0)
     return ClippedAction(np.clip(array, ACTION_LOW, ACTION_HIGH), overshoot)

@@ -25,7 +25,7 @@ import numpy as np
 from numba.core import types
 from numba.extending import intrinsic
 
-__all__ = ["fma", "pose_in_frames"]
+__all__ = ["fma", "matmul3", "pose_in_frames"]
 
 
 @intrinsic
@@ -40,8 +40,8 @@ def fma(typingctx, a, b, c):
 
 
 @numba.njit(cache=True, inline="always")
-def _matmul3(a, b, out):
-    """``out = a @ b`` for 3 × 3 matrices, OpenBLAS's sums."""
+def matmul3(a, b, out):
+    """``out = a @ b`` for 3 × 3 matrices (``b`` may be a transposed view), OpenBLAS's sums."""
     for i in range(3):
         for j in range(3):
             out[i, j] = fma(a[i, 2], b[2, j], fma(a[i, 1], b[1, j], a[i, 0] * b[0, j]))
@@ -64,4 +64,4 @@ def pose_in_frames(frame_positions, frame_rotations, frame_of, centers, rotation
         r, c = frame_rotations[frame], centers[n]
         for i in range(3):
             world_centers[row, i] = frame_positions[frame, i] + ((r[i, 0] * c[0] + r[i, 2] * c[2]) + r[i, 1] * c[1])
-        _matmul3(r, rotations[n], world_rotations[row])
+        matmul3(r, rotations[n], world_rotations[row])

@@ -97,6 +97,10 @@ def quat_to_matrix_entries(x: Scalar, y: Scalar, z: Scalar, w: Scalar, norm_sq: 
     return (1.0 - yy - zz, xy - wz, xz + wy, xy + wz, 1.0 - xx - zz, yz - wx, xz - wy, yz + wx, 1.0 - xx - yy)
 
 
+quat_entries_to_matrix = numba.njit(cache=True, inline="always")(quat_to_matrix_entries)
+""":func:`quat_to_matrix_entries` in compiled code (the same operations)."""
+
+
 def matrix_to_quat(rotation: np.ndarray) -> np.ndarray:
     """Unit quaternion ``(x, y, z, w)`` with ``w >= 0`` of a rotation matrix (Shepperd's method).
 
@@ -121,37 +125,42 @@ def matrix_to_quat(rotation: np.ndarray) -> np.ndarray:
 
 @numba.njit(cache=True)
 def _shepperd(m, quat):
-    """Shepperd's quaternion of each ``m[n]`` into ``quat[n]``; False (nothing written) if an entry is not finite.
-
-    Each quaternion is one of four algebraically equal forms of 4·w·q, the one with the largest pivot
-    (the first of equal ones), normalised (the squares summed in order) and signed so that w ≥ 0.
-    """
+    """:func:`matrix_entries_to_quat` of each ``m[n]`` into ``quat[n]``; False (nothing written) if an entry is not
+    finite."""
     for n in range(m.shape[0]):
         for i in range(3):
             for j in range(3):
                 if not math.isfinite(m[n, i, j]):
                     return False
     for n in range(m.shape[0]):
-        r = m[n]
-        trace = r[0, 0] + r[1, 1] + r[2, 2]
-        pivots = (1.0 + trace, 1.0 + 2 * r[0, 0] - trace, 1.0 + 2 * r[1, 1] - trace, 1.0 + 2 * r[2, 2] - trace)
-        best = 0
-        for k in range(1, 4):
-            if pivots[k] > pivots[best]:
-                best = k
-        if best == 0:
-            q = (r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1], pivots[0])
-        elif best == 1:
-            q = (pivots[1], r[0, 1] + r[1, 0], r[0, 2] + r[2, 0], r[2, 1] - r[1, 2])
-        elif best == 2:
-            q = (r[0, 1] + r[1, 0], pivots[2], r[1, 2] + r[2, 1], r[0, 2] - r[2, 0])
-        else:
-            q = (r[0, 2] + r[2, 0], r[1, 2] + r[2, 1], pivots[3], r[1, 0] - r[0, 1])
-        norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-        sign = -1.0 if q[3] / norm < 0.0 else 1.0
-        for k in range(4):
-            quat[n, k] = q[k] / norm * sign
+        quat[n, 0], quat[n, 1], quat[n, 2], quat[n, 3] = matrix_entries_to_quat(m[n])
     return True
+
+
+@numba.njit(cache=True, inline="always")
+def matrix_entries_to_quat(r):
+    """Shepperd's quaternion ``(x, y, z, w)`` of one finite rotation matrix ``r``, in compiled code.
+
+    One of four algebraically equal forms of 4·w·q, the one with the largest pivot (the first of equal
+    ones), normalised (the squares summed in order) and signed so that w ≥ 0.
+    """
+    trace = r[0, 0] + r[1, 1] + r[2, 2]
+    pivots = (1.0 + trace, 1.0 + 2 * r[0, 0] - trace, 1.0 + 2 * r[1, 1] - trace, 1.0 + 2 * r[2, 2] - trace)
+    best = 0
+    for k in range(1, 4):
+        if pivots[k] > pivots[best]:
+            best = k
+    if best == 0:
+        q = (r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1], pivots[0])
+    elif best == 1:
+        q = (pivots[1], r[0, 1] + r[1, 0], r[0, 2] + r[2, 0], r[2, 1] - r[1, 2])
+    elif best == 2:
+        q = (r[0, 1] + r[1, 0], pivots[2], r[1, 2] + r[2, 1], r[0, 2] - r[2, 0])
+    else:
+        q = (r[0, 2] + r[2, 0], r[1, 2] + r[2, 1], pivots[3], r[1, 0] - r[0, 1])
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    sign = -1.0 if q[3] / norm < 0.0 else 1.0
+    return q[0] / norm * sign, q[1] / norm * sign, q[2] / norm * sign, q[3] / norm * sign
 
 
 def quat_to_axis_angle(quat: np.ndarray) -> np.ndarray:
@@ -179,13 +188,19 @@ def quat_to_axis_angle(quat: np.ndarray) -> np.ndarray:
 
 @numba.njit(cache=True)
 def _axis_angles(quat, rotvec):
-    """:func:`quat_to_axis_angle` of each finite ``quat[n]`` into ``rotvec[n]``."""
+    """:func:`quat_entries_to_axis_angle` of each finite ``quat[n]`` into ``rotvec[n]``."""
     for n in range(quat.shape[0]):
-        w = min(max(quat[n, 3], -1.0), 1.0)
-        den = math.sqrt(1.0 - w * w)
-        scale = 2.0 * math.acos(w) / den if den > 0.0 else 0.0
-        for k in range(3):
-            rotvec[n, k] = quat[n, k] * scale
+        rotvec[n, 0], rotvec[n, 1], rotvec[n, 2] = quat_entries_to_axis_angle(quat[n, 0], quat[n, 1], quat[n, 2],
+                                                                              quat[n, 3])
+
+
+@numba.njit(cache=True, inline="always")
+def quat_entries_to_axis_angle(x, y, z, w):
+    """:func:`quat_to_axis_angle` of one finite quaternion, in compiled code."""
+    w = min(max(w, -1.0), 1.0)
+    den = math.sqrt(1.0 - w * w)
+    scale = 2.0 * math.acos(w) / den if den > 0.0 else 0.0
+    return x * scale, y * scale, z * scale
 
 
 def axis_angle_to_matrix(rotvec: np.ndarray) -> np.ndarray:
