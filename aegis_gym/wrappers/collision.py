@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
+import numba
 import numpy as np
 
 from aegis_gym.envs.scene import ContactScene
@@ -126,7 +127,8 @@ class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._steps += 1
-        displacement = float(np.abs(self._obstacle_position() - self._start).sum())
+        now, start = self._obstacle_position().tolist(), self._start.tolist()
+        displacement = sum(abs(a - b) for a, b in zip(now, start))  # np.abs(now - start).sum(), summed in the same order
         contact_now = self._read_substep_contacts() if self._substeps else bool(self.scene.obstacle_contacts())
         if displacement > self.displacement_threshold_m and self._first_displacement < 0:
             self._first_displacement = self._steps
@@ -159,9 +161,8 @@ class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._resting = set()
         if not self._obstacle or len(rows) == 0:
             return False
-        on_target = self._on_target(rows[:, 1:])
-        relevant = on_target[:, 0] ^ on_target[:, 1]  # one side is the obstacle or its pedestal, the other is not
-        if not relevant.any():  # e.g. only the obstacle resting on its pedestal
+        on_target, relevant, any_relevant = self._on_target(rows[:, 1:])
+        if not any_relevant:  # e.g. only the obstacle resting on its pedestal
             return False
         rows, on_target = rows[relevant], on_target[relevant]
         kinds, names = self.scene.geom_owners(rows[:, 1:])
@@ -186,19 +187,21 @@ class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 self._disturbance = (_cause(target == self._obstacle, kind, robot_system), name)
         return touching
 
-    def _on_target(self, geoms: np.ndarray) -> np.ndarray:
-        """Whether each geom belongs to the active obstacle or its support (each owner looked up once an episode)."""
-        table, top = self._target_geoms, int(geoms.max())
-        if top >= len(table):
-            table = self._target_geoms = np.concatenate([table, np.full(top + 1 - len(table), UNKNOWN, dtype=np.int8)])
-        targets = table[geoms]
-        unknown = targets == UNKNOWN
-        if unknown.any():
-            ids = np.unique(geoms[unknown])
+    def _on_target(self, geoms: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Whether each geom belongs to the active obstacle or its support (each owner looked up once an episode), which
+        contacts have exactly one side on it (the relevant ones: one side is the obstacle or its pedestal, the other
+        is not), and whether there is one."""
+        on_target, relevant, any_relevant, complete = _target_flags(self._target_geoms, geoms)
+        if not complete:
+            table, top = self._target_geoms, int(geoms.max())
+            if top >= len(table):
+                table = self._target_geoms = np.concatenate([table, np.full(top + 1 - len(table), UNKNOWN,
+                                                                            dtype=np.int8)])
+            ids = np.unique(geoms[table[geoms] == UNKNOWN])
             _, names = self.scene.geom_owners(ids)
             table[ids] = (names == self._obstacle) | ((names == self._support) if self._support else False)
-            targets = table[geoms]
-        return targets == 1
+            on_target, relevant, any_relevant, complete = _target_flags(table, geoms)
+        return on_target, relevant, any_relevant
 
     def _write(self, info: dict[str, Any], *, displacement: float, contact_now: bool, terminated: bool) -> None:
         displaced = displacement > self.displacement_threshold_m
@@ -227,3 +230,21 @@ def _cause(on_obstacle: bool, kind: str, robot_system: bool) -> str:
     if not on_obstacle:
         return "support"
     return kind if kind in ROBOT_KINDS else "carried_object"
+
+
+@numba.njit(cache=True)
+def _target_flags(table, geoms):
+    """:meth:`CollisionMonitorWrapper._on_target` from the per-geom ``table`` (1 target, 0 not, UNKNOWN), and False
+    as the last value when a geom is not in it yet."""
+    on_target = np.zeros(geoms.shape, dtype=np.bool_)
+    relevant = np.zeros(geoms.shape[0], dtype=np.bool_)
+    any_relevant = False
+    for row in range(geoms.shape[0]):
+        for side in range(2):
+            geom = geoms[row, side]
+            if geom >= table.size or table[geom] == UNKNOWN:
+                return on_target, relevant, False, False
+            on_target[row, side] = table[geom] == 1
+        relevant[row] = on_target[row, 0] != on_target[row, 1]
+        any_relevant |= relevant[row]
+    return on_target, relevant, any_relevant, True
