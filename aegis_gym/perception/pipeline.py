@@ -294,7 +294,7 @@ class GraspTracker:
         Returns:
             ``"grasped"`` on the step holding starts, ``"released"`` on the step it ends, else ``""``.
         """
-        gap = float(np.abs(np.asarray(finger_qpos, dtype=np.float64)).sum())
+        gap = sum(map(abs, np.asarray(finger_qpos, dtype=np.float64).ravel().tolist()))  # numpy's sum, in order
         self._still = self._still + 1 if abs(gap - self._gap) < self.settle else 0
         self._gap = gap
         closing = command > 0.0

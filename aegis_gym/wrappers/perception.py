@@ -311,6 +311,7 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._updated_at = 0
         self._carried: CarriedCapture | None = None
         self._carried_state = self._carried_record("none", "", 0, -1, "")
+        self._update_fields = self._updated_fields()
         self._lift_from: float | None = None
         self._carried_attempts = 0
 
@@ -459,6 +460,7 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._notes = self._identify_notes + clouds[0].notes
         self._time_ms = (time.perf_counter() - start) * 1e3
         self._updated_at = self._steps
+        self._update_fields = self._updated_fields()
 
     # ------------------------------------------------------------------ carried object
     def _release(self) -> None:
@@ -525,6 +527,11 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     # ------------------------------------------------------------------ info
     def _info(self) -> dict[str, Any]:
+        fields = self._update_fields
+        return {**fields, "stage_counts": dict(fields["stage_counts"]), "carried": dict(self._carried_state)}
+
+    def _updated_fields(self) -> dict[str, Any]:
+        """The fields of ``info["grounding"]`` set by an update (every step copies them), ``carried`` aside."""
         primary = self._clouds[0] if self._clouds else GroundedCloud.empty(self._name, "obstacle", "")
         notes = self._notes
         status = "empty" if len(primary.points) == 0 else ("fallback" if notes else "ok")
@@ -542,7 +549,6 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "members": tuple(cloud.name for cloud in self._clouds),
             "member_roles": tuple(cloud.role for cloud in self._clouds),
             "member_points": tuple(int(len(cloud.points)) for cloud in self._clouds),
-            "carried": dict(self._carried_state),
         }
 
 
