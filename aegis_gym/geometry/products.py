@@ -3,7 +3,8 @@
 A compiled loop (numba) replaces a handful of numpy calls on a per-step path, but a float sum
 depends on its order: these kernels add the terms as numpy did where the recorded results come
 from (numpy 1.26, OpenBLAS on x86-64), so the compiled path gives those values bit for bit. A
-3 × 3 matrix product is OpenBLAS's: one fused multiply-add per term, k ascending; the stacked
+3 × 3 matrix product is OpenBLAS's: one fused multiply-add per term, k ascending; its 3 × 3
+matrix-vector product starts from the middle term and fuses the first, then the last; the stacked
 matrix-vector ``np.einsum("nij,nj->ni")`` pairs its first and last terms, then adds the middle one.
 Elsewhere (another BLAS, a CPU without FMA) numpy's own sums differ from these in the last bits,
 as they differ between machines already.
@@ -20,12 +21,16 @@ Example:
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 from numba.core import types
 from numba.extending import intrinsic
 
-__all__ = ["fma", "matmul3", "pose_in_frames"]
+from aegis_gym.geometry.rotations import quat_entries_to_matrix
+
+__all__ = ["fma", "matmul3", "matvec3", "pose_in_frames", "pose_in_quat_frame"]
 
 
 @intrinsic
@@ -45,6 +50,37 @@ def matmul3(a, b, out):
     for i in range(3):
         for j in range(3):
             out[i, j] = fma(a[i, 2], b[2, j], fma(a[i, 1], b[1, j], a[i, 0] * b[0, j]))
+
+
+@numba.njit(cache=True, inline="always")
+def matvec3(a, x, out):
+    """``out = a @ x`` for a 3 × 3 matrix and a 3-vector, OpenBLAS's sums."""
+    for i in range(3):
+        out[i] = fma(a[i, 2], x[2], fma(a[i, 0], x[0], a[i, 1] * x[1]))
+
+
+@numba.njit(cache=True)
+def pose_in_quat_frame(position, quat, center, rotation):
+    """An ellipsoid given in a frame, placed at the frame's pose ``position``, ``quat`` (x, y, z, w): p + R·c, R·S.
+
+    Returns:
+        The world centre (3,), rotation (3, 3), and False instead of True (and NaN) for a quaternion that
+        ``quat_to_matrix`` refuses (a non-finite entry, a squared norm below 1e-12).
+    """
+    world_center, world_rotation = np.full(3, np.nan), np.full((3, 3), np.nan)
+    x, y, z, w = quat[0], quat[1], quat[2], quat[3]
+    norm_sq = x * x + y * y + z * z + w * w
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z) and math.isfinite(w)) or norm_sq < 1e-12:
+        return world_center, world_rotation, False
+    entries = quat_entries_to_matrix(x, y, z, w, norm_sq)
+    frame = np.empty((3, 3))
+    for k in range(9):
+        frame[k // 3, k % 3] = entries[k]
+    matvec3(frame, center, world_center)
+    for i in range(3):
+        world_center[i] += position[i]
+    matmul3(frame, rotation, world_rotation)
+    return world_center, world_rotation, True
 
 
 @numba.njit(cache=True)

@@ -27,7 +27,7 @@ import numpy as np
 from aegis_gym.envs.scene import CameraFrame
 from aegis_gym.errors import StackError
 from aegis_gym.geometry import Ellipsoid, fit_mvee, fit_mvee_pieces, quat_to_matrix
-from aegis_gym.geometry.products import pose_in_frames
+from aegis_gym.geometry.products import pose_in_frames, pose_in_quat_frame
 from aegis_gym.geometry.gripper import EE_OFFSET, EE_SEMI_AXES, TALL_OBJECT_SEMI_AXES
 from aegis_gym.perception.clean import DEFAULT_EPS_SCALE, DEFAULT_KEEP_FRACTION, DEFAULT_MIN_POINTS, STAGES
 from aegis_gym.perception.grounding import GroundingDinoDetector, segmentation_mask
@@ -832,7 +832,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             position, quat = scene.ee_pose()
         else:
             position, quat = scene.object_poses()[capture.frame]
-        return _posed(self._carried_shape, np.asarray(position, dtype=np.float64), quat_to_matrix(quat))
+        return _posed(self._carried_shape, position, quat)
 
     def _protected(self, scene: Any, ee: Pose | None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """The protected slots at the current pose: active flags and (P, ...) centre/rotation/semi-axes arrays."""
@@ -849,7 +849,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         """The one gripper ellipsoid now: the collision-mesh MVEE or the paper's proxy, on the end effector."""
         position, quat = scene.ee_pose()
         if self._gripper_mesh is not None:
-            return _posed(self._gripper_mesh, np.asarray(position, dtype=np.float64), quat_to_matrix(quat))
+            return _posed(self._gripper_mesh, position, quat)
         paper = Ellipsoid.attached(position, quat, self._episode_semi_axes, self.ee_offset)
         return paper.center, paper.rotation, paper.semi_axes
 
@@ -945,9 +945,15 @@ class _Riders(NamedTuple):
                            self.of_slot, self.centers, self.rotations, self.rows, center, rotation)
 
 
-def _posed(shape: Ellipsoid, position: np.ndarray, rotation: np.ndarray) -> Pose:
+def _posed(shape: Ellipsoid, position: np.ndarray, quat_xyzw: np.ndarray) -> Pose:
     """An ellipsoid given in a frame, moved to that frame's world pose (a rigid motion keeps it valid)."""
-    return position + rotation @ shape.center, rotation @ shape.rotation, shape.semi_axes
+    position, quat = np.asarray(position, dtype=np.float64), np.asarray(quat_xyzw, dtype=np.float64)
+    if position.shape != (3,) or quat.shape != (4,):
+        raise ValueError(f"a frame pose is a (3,) position and a (4,) quaternion, got {position.shape}, {quat.shape}")
+    center, rotation, valid = pose_in_quat_frame(position, quat, shape.center, shape.rotation)
+    if not valid:
+        quat_to_matrix(quat)  # raises its error
+    return center, rotation, shape.semi_axes
 
 
 def _slots(ellipsoids: Sequence[Ellipsoid | None], count: int) -> dict[str, np.ndarray]:
