@@ -534,8 +534,6 @@ class EllipsoidCBF:
             if pairs.shape != (len(names), len(obstacles)) or pairs.dtype != np.bool_:
                 raise ValueError(f"pairs must be a bool array of shape {(len(names), len(obstacles))} (protected × "
                                  f"obstacles); got {pairs.dtype} {pairs.shape}")
-            if pairs.all():
-                pairs = None
         return self._step(action, nominal, bodies, obstacles, start, pairs)
 
     def _step(
@@ -564,12 +562,13 @@ class EllipsoidCBF:
         if not names:
             return action.copy(), FilterReport(np.full(count, math.inf), math.inf, False, True, _elapsed_us(start),
                                                0.0, pair_h=np.zeros((0, count)))
-        if pairs is not None:
-            states[~pairs] = math.nan  # a pruned pair starts again from the centre direction when it comes back
-            if not pairs.any():
+        if pairs is None:
+            body_rows, obstacle_rows = _every_pair(len(names), count)
+        else:
+            body_rows, obstacle_rows = _kept_pairs(pairs, states)
+            if not body_rows.size:
                 return action.copy(), FilterReport(np.full(count, math.inf), math.inf, False, True, _elapsed_us(start),
                                                    0.0, pair_h=np.full((len(names), count), math.inf), protected=names)
-        body_rows, obstacle_rows = _every_pair(len(names), count) if pairs is None else np.nonzero(pairs)
         centers, shapes = self._obstacle_constants(obstacles)
         packed, rows, pair_h, h, h_min = _pair_rows(
             bodies.centers, bodies.rotations.reshape(-1, 9), 1.0 / bodies.semi_axes, bodies.levers, bodies.twist_maps,
@@ -737,6 +736,27 @@ def _pair_rows(centers, rotations, inv_semi_axes, levers, twist_maps, drifts, ob
         if rows[i, 0] < h_min:
             h_min = rows[i, 0]
     return packed, rows, pair_h, h, h_min
+
+
+@numba.njit(cache=True)
+def _kept_pairs(pairs, states):
+    """The (body, obstacle) indices of the True ``pairs``, bodies outer (``np.nonzero``'s order); a pruned pair's
+    virtual vector becomes NaN in ``states``: it starts again from the centre direction when it comes back."""
+    count = 0
+    for body in range(pairs.shape[0]):
+        for obstacle in range(pairs.shape[1]):
+            if pairs[body, obstacle]:
+                count += 1
+            else:
+                states[body, obstacle] = math.nan
+    body_rows, obstacle_rows = np.empty(count, dtype=np.int64), np.empty(count, dtype=np.int64)
+    row = 0
+    for body in range(pairs.shape[0]):
+        for obstacle in range(pairs.shape[1]):
+            if pairs[body, obstacle]:
+                body_rows[row], obstacle_rows[row] = body, obstacle
+                row += 1
+    return body_rows, obstacle_rows
 
 
 @numba.njit(cache=True)
