@@ -152,6 +152,8 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._slot_names: tuple[str, ...] = ()
         self._slot_twists: tuple[str, ...] = ()
         self._slot_rows: dict[str, int] = {}
+        self._body_names: tuple[str, ...] = ()  # the protected bodies last handed to the filter, and their slots
+        self._body_rows = np.zeros(0, dtype=np.int64)
         self._slot_links = np.zeros(0, dtype=np.int64)  # per slot, its link's index in ``_links``; -1 on the EE
         self._links: tuple[str, ...] = ()
         self._intervention_count = 0
@@ -265,20 +267,24 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                               slots["protected_semi_axes"], np.asarray(ee_position, dtype=np.float64),
                               _NO_TWIST if disturbance is None else disturbance, *link_arrays, self.drift)
         names = slots["protected_names"]
-        return ProtectedBodies(tuple([names[row] for row in rows.tolist()]), *arrays), close[rows] if prune else None
+        self._body_rows = rows  # the record's slot of each body (its names are the filter report's ``protected``)
+        self._body_names = tuple([names[row] for row in rows.tolist()])
+        return ProtectedBodies(self._body_names, *arrays), close[rows] if prune else None
 
     def _record(self, nominal: np.ndarray, safe: np.ndarray, report: FilterReport, *, active: bool, intervened: bool,
                 escaping: bool, disturbance: np.ndarray | None = None) -> dict[str, Any]:
         """``info["cbf"]``; ``nominal`` and ``disturbance`` are fresh arrays nothing else keeps."""
-        rows = np.array([self._slot_rows[name] for name in report.protected], dtype=np.int64)
+        rows = (self._body_rows if report.protected is self._body_names
+                else np.array([self._slot_rows[name] for name in report.protected], dtype=np.int64))
         far = self._far_gaps  # pairs beyond near_distance: their distance's lower bound
-        h, pairs = _recorded_h(self._slots, len(self._slot_names), np.asarray(report.h, dtype=np.float64), rows,
-                               np.asarray(report.pair_h, dtype=np.float64), _NO_GAPS if far is None else far)
+        h, h_min, pairs = _recorded_h(self._slots, len(self._slot_names), np.asarray(report.h, dtype=np.float64),
+                                      rows, np.asarray(report.pair_h, dtype=np.float64),
+                                      _NO_GAPS if far is None else far)
         safe_action = np.array(safe, dtype=np.float64)
         correction = safe_action - nominal
         return {
             "h": h,
-            "h_min": float(h.min(initial=np.inf)),
+            "h_min": h_min,
             "h_pairs": pairs,
             "binding": report.binding[0][0] if report.binding else "",
             "intervened": intervened,
@@ -379,8 +385,9 @@ def _rows_bodies(rows, slot_links, on_link, centers, rotations, semi_axes, ee_po
 
 @numba.njit(cache=True)
 def _recorded_h(slots, protected, report_h, rows, pair_h, far_gaps):
-    """``h`` (M,) and ``h_pairs`` (P, M) of the record: the filter's values (its pair rows are slots ``rows``), +inf
-    elsewhere, lowered to the ``far_gaps`` (P, J) of the pruned pairs (numpy's NaN-propagating minimum)."""
+    """``h`` (M,), ``h_min`` and ``h_pairs`` (P, M) of the record: the filter's values (its pair rows are slots
+    ``rows``), +inf elsewhere, lowered to the ``far_gaps`` (P, J) of the pruned pairs (numpy's NaN-propagating
+    minimum)."""
     h = np.full(slots, math.inf)
     h[:report_h.size] = report_h
     pairs = np.full((protected, slots), math.inf)
@@ -393,7 +400,10 @@ def _recorded_h(slots, protected, report_h, rows, pair_h, far_gaps):
             pairs[slot, obstacle] = _minimum(pairs[slot, obstacle], far_gaps[slot, obstacle])
             lowest = _minimum(lowest, far_gaps[slot, obstacle])
         h[obstacle] = _minimum(h[obstacle], lowest)
-    return h, pairs
+    h_min = math.inf
+    for value in h:
+        h_min = _minimum(h_min, value)
+    return h, h_min, pairs
 
 
 @numba.njit(cache=True, inline="always")
