@@ -687,6 +687,11 @@ class SafeLiberoScene:
     def body_position(self, name: str) -> np.ndarray:
         return np.array(self.sim.data.xpos[self._root_body[name]], dtype=np.float64)
 
+    def object_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """``object_poses()[name]`` without reading every object's pose (the carried object's, each step)."""
+        data, body = self.sim.data, self._root_body[name]
+        return data.xpos[body].copy(), data.xquat[body][[1, 2, 3, 0]]
+
     # ------------------------------------------------------------------ SceneInterface
     def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
         data = self.sim.data
