@@ -22,6 +22,7 @@ from aegis_gym.wrappers._checks import require_info, require_pose_actions, requi
 OBSTACLE_FIELDS = ("center", "rotation", "semi_axes")
 PROTECTED_FIELDS = ("protected_names", "protected_twist", "protected_active", "protected_center",
                     "protected_rotation", "protected_semi_axes")
+_PROTECTED_KEYS = frozenset(PROTECTED_FIELDS)
 EE_TWIST = "ee"
 NEAR_DISTANCE = 0.15
 """m. OSC_POSE moves the arm ≈ 0.25 m/s per action unit (the forearm up to ≈ 0.5 m/s with a fast wrist
@@ -214,8 +215,8 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         """Keep the valid obstacles (first ``count`` rows) and the protected slots of ``info["ellipsoids"]``."""
         producer = "EllipsoidFitWrapper (inside ObstacleGroundingWrapper)"
         ellipsoids = require_info(info, "ellipsoids", "CBFActionWrapper", producer)
-        missing = [key for key in PROTECTED_FIELDS if key not in ellipsoids]
-        if missing:
+        if not ellipsoids.keys() >= _PROTECTED_KEYS:
+            missing = [key for key in PROTECTED_FIELDS if key not in ellipsoids]
             raise StackError(f"info['ellipsoids'] lacks {missing}: its producer must write the protected "
                                "ellipsoids (see docs/info_contract.md; EllipsoidFitWrapper does)")
         count = int(ellipsoids["count"])
