@@ -11,10 +11,9 @@ as they differ between machines already.
 
 Example:
     >>> turned = np.array([[[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]])  # a frame at x = 1, 90° about z
-    >>> centers, rotations = np.full((2, 3), np.nan), np.full((2, 3, 3), np.nan)
     >>> one = np.zeros(1, dtype=np.int64)
-    >>> pose_in_frames(np.array([[1.0, 0.0, 0.0]]), turned, one, np.array([[0.1, 0.0, 0.0]]), np.eye(3)[None],
-    ...                one + 1, centers, rotations)
+    >>> centers, rotations = pose_in_frames(np.array([[1.0, 0.0, 0.0]]), turned, one, np.array([[0.1, 0.0, 0.0]]),
+    ...                                     np.eye(3)[None], one + 1, 2)
     >>> centers.tolist()[1], bool((rotations[1] == turned[0]).all()), bool(np.isnan(centers[0]).all())
     ([1.0, 0.1, 0.0], True, True)
 """
@@ -84,20 +83,23 @@ def pose_in_quat_frame(position, quat, center, rotation):
 
 
 @numba.njit(cache=True)
-def pose_in_frames(frame_positions, frame_rotations, frame_of, centers, rotations, rows, world_centers,
-                   world_rotations):
+def pose_in_frames(frame_positions, frame_rotations, frame_of, centers, rotations, rows, count):
     """Ellipsoids given in frames, placed in the world: centres p + R·c and rotations R·S of frame ``frame_of[n]``.
 
     Args:
         frame_positions, frame_rotations: (F, 3) and (F, 3, 3) world poses of the frames.
         frame_of: (N,) int64, the frame each ellipsoid rides in.
         centers, rotations: (N, 3) and (N, 3, 3), the ellipsoids in their frames (the semi-axes do not change).
-        rows: (N,) int64, the row of ``world_centers`` (M, 3) and ``world_rotations`` (M, 3, 3) each one is
-            written to; the other rows are left as they are.
+        rows, count: each ellipsoid's row (int64) among ``count`` rows.
+
+    Returns:
+        (count, 3) world centres and (count, 3, 3) world rotations, NaN in the rows no ellipsoid has.
     """
+    world_centers, world_rotations = np.full((count, 3), np.nan), np.full((count, 3, 3), np.nan)
     for n in range(frame_of.size):
         frame, row = frame_of[n], rows[n]
         r, c = frame_rotations[frame], centers[n]
         for i in range(3):
             world_centers[row, i] = frame_positions[frame, i] + ((r[i, 0] * c[0] + r[i, 2] * c[2]) + r[i, 1] * c[1])
         matmul3(r, rotations[n], world_rotations[row])
+    return world_centers, world_rotations

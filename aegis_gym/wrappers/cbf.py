@@ -253,24 +253,23 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         """
         slots = self._protected
         prune = bool(self._obstacles) and self.near_distance is not None and not every_slot
-        near, close, far_gaps, any_far, on_link = _near_slots(
+        rows, pairs, far_gaps, any_far, on_link, body_links = _near_slots(
             slots["protected_center"], slots["protected_semi_axes"], slots["protected_active"], self._obstacle_centers,
             self._reach, self.near_distance if prune else math.inf, prune, self._slot_links, len(self._links))
         self._far_gaps = far_gaps if any_far else None  # what the record reports for them: a lower bound of h
-        rows = np.flatnonzero(near)
         links = tuple(link for link, kinematics_row in zip(self._links, on_link.tolist()) if kinematics_row >= 0)
         link_arrays = _NO_LINKS
         if links:
             kinematics = self.env.unwrapped.scene.link_kinematics(links)
             link_arrays = tuple(np.asarray(array, dtype=np.float64)
                                 for array in (kinematics.positions, kinematics.twist_maps, kinematics.drift))
-        arrays = _rows_bodies(rows, self._slot_links, on_link, slots["protected_center"], slots["protected_rotation"],
+        arrays = _rows_bodies(rows, body_links, slots["protected_center"], slots["protected_rotation"],
                               slots["protected_semi_axes"], np.asarray(ee_position, dtype=np.float64),
                               _NO_TWIST if disturbance is None else disturbance, *link_arrays, self.drift)
         names = slots["protected_names"]
         self._body_rows = rows  # the record's slot of each body (its names are the filter report's ``protected``)
         self._body_names = tuple([names[row] for row in rows.tolist()])
-        return ProtectedBodies(self._body_names, *arrays), close[rows] if prune else None
+        return ProtectedBodies(self._body_names, *arrays), pairs if prune else None
 
     def _record(self, nominal: np.ndarray, safe: np.ndarray, report: FilterReport, *, active: bool, intervened: bool,
                 escaping: bool, disturbance: np.ndarray | None = None) -> dict[str, Any]:
@@ -315,10 +314,11 @@ _NO_GAPS = np.zeros((0, 0))
 def _near_slots(centers, semi_axes, active, obstacle_centers, reach, near_distance, prune, slot_links, link_count):
     """Which protected slots get rows (:meth:`CBFActionWrapper._protected_bodies`), in one compiled call.
 
-    Returns ``near`` (P,): the active slots, with ``prune`` only those with a pair whose gap (centre distance
-    minus both largest semi-axes) is at most ``near_distance``; ``close`` (P, J): those pairs; ``far_gaps`` (P, J):
-    the gap of every other active pair, +inf elsewhere, and whether there is one; ``on_link`` (L,): per link, its
-    row among the links with a near slot (in link order), -1 without one.
+    Returns ``rows``: the active slots, with ``prune`` only those with a pair whose gap (centre distance minus both
+    largest semi-axes) is at most ``near_distance``; ``pairs`` (len(rows), J): those pairs; ``far_gaps`` (P, J): the
+    gap of every other active pair, +inf elsewhere, and whether there is one; ``on_link`` (L,): per link, its row
+    among the links with a near slot (in link order), -1 without one; ``body_links``: per row, its link's row, -1
+    for a slot on the end effector.
     """
     count, obstacles = centers.shape[0], obstacle_centers.shape[0]
     near = active.copy()
@@ -344,37 +344,44 @@ def _near_slots(centers, semi_axes, active, obstacle_centers, reach, near_distan
                     far_gaps[slot, obstacle] = gap
                     any_far = True
             near[slot] = near_pair
+    rows = np.nonzero(near)[0]
     on_link = np.full(link_count, -1)
-    for slot in range(count):
-        if near[slot] and slot_links[slot] >= 0:
+    for slot in rows:
+        if slot_links[slot] >= 0:
             on_link[slot_links[slot]] = 0
     used = 0
     for link in range(link_count):
         if on_link[link] == 0:
             on_link[link] = used
             used += 1
-    return near, close, far_gaps, any_far, on_link
+    body_links = np.full(rows.size, -1)
+    for body in range(rows.size):
+        if slot_links[rows[body]] >= 0:
+            body_links[body] = on_link[slot_links[rows[body]]]
+    pairs = np.empty((rows.size, obstacles), dtype=np.bool_)
+    for body in range(rows.size):
+        pairs[body] = close[rows[body]]
+    return rows, pairs, far_gaps, any_far, on_link, body_links
 
 
 @numba.njit(cache=True)
-def _rows_bodies(rows, slot_links, on_link, centers, rotations, semi_axes, ee_position, disturbance, link_positions,
+def _rows_bodies(rows, body_links, centers, rotations, semi_axes, ee_position, disturbance, link_positions,
                  link_twist_maps, link_drift, drift):
-    """The :class:`ProtectedBodies` arrays of slots ``rows``: a slot on the end effector moves with its twist (the
-    identity map, lever from the EE site, ``disturbance`` as drift), one on a link with the link's row of the
-    ``link_*`` kinematics (``on_link``; its drift only with ``drift``)."""
+    """The :class:`ProtectedBodies` arrays of slots ``rows``: a slot on the end effector (``body_links`` -1) moves with
+    its twist (the identity map, lever from the EE site, ``disturbance`` as drift), one on a link with that row of the
+    ``link_*`` kinematics (its drift only with ``drift``)."""
     count = rows.size
     body_centers, body_rotations, body_semi_axes = np.empty((count, 3)), np.empty((count, 3, 3)), np.empty((count, 3))
     levers, twist_maps, drifts = np.empty((count, 3)), np.zeros((count, 6, 6)), np.zeros((count, 6))
     for body in range(count):
-        row, link = rows[body], slot_links[rows[body]]
+        row, link = rows[body], body_links[body]
         body_centers[body], body_rotations[body], body_semi_axes[body] = centers[row], rotations[row], semi_axes[row]
         if link >= 0:
-            kinematics = on_link[link]
             for axis in range(3):
-                levers[body, axis] = centers[row, axis] - link_positions[kinematics, axis]
-            twist_maps[body] = link_twist_maps[kinematics]
+                levers[body, axis] = centers[row, axis] - link_positions[link, axis]
+            twist_maps[body] = link_twist_maps[link]
             if drift:
-                drifts[body] = link_drift[kinematics]
+                drifts[body] = link_drift[link]
         else:
             for axis in range(3):
                 levers[body, axis] = centers[row, axis] - ee_position[axis]

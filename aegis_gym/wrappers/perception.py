@@ -839,8 +839,9 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _protected(self, scene: Any, ee: Pose | None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """The protected slots at the current pose: active flags and (P, ...) centre/rotation/semi-axes arrays."""
-        active, center, rotation, semi_axes = (array.copy() for array in self._riders.blank)
-        self._riders.pose(scene, center, rotation)
+        riders = self._riders
+        active, semi_axes = riders.active.copy(), riders.semi_axes.copy()
+        center, rotation = riders.posed(scene, len(active))
         for part, row in self._ee_parts:
             pose = ee if part == "gripper" else self._carried_world(scene)
             if pose is not None:
@@ -920,7 +921,8 @@ class _Riders(NamedTuple):
     of_slot: np.ndarray  # per slot, the index of its body in ``bodies``
     centers: np.ndarray  # (S, 3), (S, 3, 3): the pieces in their bodies' frames
     rotations: np.ndarray
-    blank: tuple[np.ndarray, ...]  # read-only protected fields before a step: these slots active, their semi-axes set
+    active: np.ndarray  # read-only (P,), (P, 3): each step's first protected_active and protected_semi_axes (these
+    semi_axes: np.ndarray  # slots active with their semi-axes, the others inactive and NaN)
 
     @classmethod
     def join(cls, groups: Sequence[tuple[_BodySlots, int]], count: int) -> _Riders:
@@ -932,20 +934,19 @@ class _Riders(NamedTuple):
         centers, rotations, semi_axes = (
             np.concatenate([np.zeros((0, *shape)), *(getattr(slots, key) for slots, _ in groups)])
             for key, shape in (("centers", (3,)), ("rotations", (3, 3)), ("semi_axes", (3,))))
-        active = np.zeros(count, dtype=bool)
-        active[rows] = True
-        blank = (active, *(np.full((count, *shape), np.nan) for shape in ((3,), (3, 3), (3,))))
-        blank[3][rows] = semi_axes
-        for array in blank:
-            array.flags.writeable = False
-        return cls(bodies, rows, np.array(of_slot, dtype=np.int64), centers, rotations, blank)
+        active, blank_semi_axes = np.zeros(count, dtype=bool), np.full((count, 3), np.nan)
+        active[rows], blank_semi_axes[rows] = True, semi_axes
+        active.flags.writeable = blank_semi_axes.flags.writeable = False
+        return cls(bodies, rows, np.array(of_slot, dtype=np.int64), centers, rotations, active, blank_semi_axes)
 
-    def pose(self, scene: Any, center: np.ndarray, rotation: np.ndarray) -> None:
-        """Write the slots' world centres and rotations now into their rows (one ``scene.link_poses`` call)."""
-        if self.bodies:
-            positions, rotations = scene.link_poses(self.bodies)
-            pose_in_frames(np.asarray(positions, dtype=np.float64), np.asarray(rotations, dtype=np.float64),
-                           self.of_slot, self.centers, self.rotations, self.rows, center, rotation)
+    def posed(self, scene: Any, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """(count, 3) centres and (count, 3, 3) rotations: these slots' in the world now (one ``scene.link_poses``
+        call), NaN in the other rows."""
+        if not self.bodies:
+            return np.full((count, 3), np.nan), np.full((count, 3, 3), np.nan)
+        positions, rotations = scene.link_poses(self.bodies)
+        return pose_in_frames(np.asarray(positions, dtype=np.float64), np.asarray(rotations, dtype=np.float64),
+                              self.of_slot, self.centers, self.rotations, self.rows, count)
 
 
 def _posed(shape: Ellipsoid, position: np.ndarray, quat_xyzw: np.ndarray) -> Pose:
