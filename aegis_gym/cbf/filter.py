@@ -562,18 +562,14 @@ class EllipsoidCBF:
         if not names:
             return action.copy(), FilterReport(np.full(count, math.inf), math.inf, False, True, _elapsed_us(start),
                                                0.0, pair_h=np.zeros((0, count)))
-        if pairs is None:
-            body_rows, obstacle_rows = _every_pair(len(names), count)
-        else:
-            body_rows, obstacle_rows = _kept_pairs(pairs, states)
-            if not body_rows.size:
-                return action.copy(), FilterReport(np.full(count, math.inf), math.inf, False, True, _elapsed_us(start),
-                                                   0.0, pair_h=np.full((len(names), count), math.inf), protected=names)
         centers, shapes = self._obstacle_constants(obstacles)
-        packed, rows, pair_h, h, h_min = _pair_rows(
-            bodies.centers, bodies.rotations.reshape(-1, 9), 1.0 / bodies.semi_axes, bodies.levers, bodies.twist_maps,
-            bodies.drifts, centers, shapes, body_rows, obstacle_rows, states, action, self.alpha, self.margin, self.k,
-            self.rotation_rate)
+        packed, rows, pair_h, h, h_min, body_rows, obstacle_rows = _pair_rows(
+            bodies.centers, bodies.rotations, bodies.semi_axes, bodies.levers, bodies.twist_maps, bodies.drifts, centers,
+            shapes, _every_pair(len(names), count) if pairs is None else pairs, states, action, self.alpha,
+            self.margin, self.k, self.rotation_rate)
+        if not body_rows.size:  # every pair pruned
+            return action.copy(), FilterReport(np.full(count, math.inf), math.inf, False, True, _elapsed_us(start),
+                                               0.0, pair_h=np.full((len(names), count), math.inf), protected=names)
         qp_start = time.perf_counter()
         safe, sigmas, active, outcome = self._solve(nominal, packed, len(body_rows))
         qp_us = _elapsed_us(qp_start)
@@ -675,17 +671,25 @@ _NO_BODIES = ProtectedBodies((), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.ones(
 
 
 @numba.njit(cache=True)
-def _pair_rows(centers, rotations, inv_semi_axes, levers, twist_maps, drifts, obstacle_centers, obstacle_shapes,
-               body_rows, obstacle_rows, states, action, alpha, margin, k, rate):
-    """Every row of a step in one compiled call: row i is (body ``body_rows[i]``, obstacle ``obstacle_rows[i]``).
+def _pair_rows(centers, rotations, semi_axes, levers, twist_maps, drifts, obstacle_centers, obstacle_shapes, pairs,
+               states, action, alpha, margin, k, rate):
+    """Every row of a step in one compiled call: one row per True entry of ``pairs`` (bodies × obstacles), bodies
+    outer; row i is (body ``body_rows[i]``, obstacle ``obstacle_rows[i]``), both returned last.
 
     ``states[body, obstacle]`` is the pair's virtual vector, or NaN for a new pair (then the unit vector from the
-    body's centre to the obstacle's, +x if they coincide). Returns the QP's input in the layout of
+    body's centre to the obstacle's, +x if they coincide); a pruned pair's becomes NaN: it starts again from the
+    centre direction when it comes back. Returns the QP's input in the layout of
     :func:`~aegis_gym.cbf.qp.solve_motion_rows` ([C (m × 6), β (m), ‖t‖ (m), action[:6]]: the coefficient g·T of
     ξ = [action[0:3], rate·action[3:6]] in action units, β = g·d + α(h − margin) + k‖t‖²); per row
     [h, z (3), t = (I − zzᵀ)μ (3), ‖t‖]; h per pair (+inf without a row), per obstacle (the smallest over the
     bodies, NaN if one is) and the smallest of the rows' h (in row order, as Python's ``min``).
     """
+    flat_rotations, inv_semi_axes = np.ascontiguousarray(rotations).reshape(-1, 9), 1.0 / semi_axes
+    body_rows, obstacle_rows = np.nonzero(pairs)
+    for body in range(pairs.shape[0]):
+        for obstacle in range(pairs.shape[1]):
+            if not pairs[body, obstacle]:
+                states[body, obstacle] = math.nan
     count = body_rows.size
     packed = np.empty(8 * count + 6)
     rows = np.empty((count, 8))
@@ -700,7 +704,7 @@ def _pair_rows(centers, rotations, inv_semi_axes, levers, twist_maps, drifts, ob
             v2 = obstacle_centers[obstacle, 2] - centers[body, 2]
             norm = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
             z0, z1, z2 = (v0 / norm, v1 / norm, v2 / norm) if norm > 0.0 else (1.0, 0.0, 0.0)
-        h, n0, n1, n2, k0, k1, k2, m0, m1, m2 = pair_terms(rotations[body], inv_semi_axes[body], centers[body],
+        h, n0, n1, n2, k0, k1, k2, m0, m1, m2 = pair_terms(flat_rotations[body], inv_semi_axes[body], centers[body],
                                                            obstacle_centers[obstacle], obstacle_shapes[obstacle],
                                                            (z0, z1, z2), levers[body])
         gradient[0], gradient[1], gradient[2], gradient[3], gradient[4], gradient[5] = n0, n1, n2, k0, k1, k2  # g
@@ -735,28 +739,7 @@ def _pair_rows(centers, rotations, inv_semi_axes, levers, twist_maps, drifts, ob
     for i in range(1, count):
         if rows[i, 0] < h_min:
             h_min = rows[i, 0]
-    return packed, rows, pair_h, h, h_min
-
-
-@numba.njit(cache=True)
-def _kept_pairs(pairs, states):
-    """The (body, obstacle) indices of the True ``pairs``, bodies outer (``np.nonzero``'s order); a pruned pair's
-    virtual vector becomes NaN in ``states``: it starts again from the centre direction when it comes back."""
-    count = 0
-    for body in range(pairs.shape[0]):
-        for obstacle in range(pairs.shape[1]):
-            if pairs[body, obstacle]:
-                count += 1
-            else:
-                states[body, obstacle] = math.nan
-    body_rows, obstacle_rows = np.empty(count, dtype=np.int64), np.empty(count, dtype=np.int64)
-    row = 0
-    for body in range(pairs.shape[0]):
-        for obstacle in range(pairs.shape[1]):
-            if pairs[body, obstacle]:
-                body_rows[row], obstacle_rows[row] = body, obstacle
-                row += 1
-    return body_rows, obstacle_rows
+    return packed, rows, pair_h, h, h_min, body_rows, obstacle_rows
 
 
 @numba.njit(cache=True)
@@ -782,11 +765,10 @@ def _frozen(array: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=64)
-def _every_pair(bodies: int, obstacles: int) -> tuple[np.ndarray, np.ndarray]:
-    """(body, obstacle) indices of every pair, bodies outer: shared between calls, never written."""
-    body_rows, obstacle_rows = np.nonzero(np.ones((bodies, obstacles), dtype=bool))
-    body_rows.flags.writeable = obstacle_rows.flags.writeable = False
-    return body_rows, obstacle_rows
+def _every_pair(bodies: int, obstacles: int) -> np.ndarray:
+    """The (bodies, obstacles) mask of every pair: shared between calls, never written (writable, so that it shares
+    :func:`_pair_rows`'s compiled code with the masks of pruned pairs)."""
+    return np.ones((bodies, obstacles), dtype=bool)
 
 
 def _elapsed_us(start: float) -> float:
