@@ -243,21 +243,21 @@ class ArmKinematics:
         for (linear, angular), body in zip(halves[1:], self._body_ids):
             mujoco.mj_jacBody(model, data, linear, angular, body)
         mujoco.mj_fullM(model, self._full_mass, data.qM)
-        twist_maps, drift, ee_twist = _twist_maps(self._jacobians, self._full_mass, data.qpos, data.qvel, self.dofs,
-                                                  self._qpos, self._free_above, self._free_below)
-        positions, rotations = self.poses()
-        return LinkKinematics(names=self.names, positions=positions, rotations=rotations, twist_maps=twist_maps,
-                              drift=drift, ee_twist=ee_twist)
+        return LinkKinematics(self.names, *_link_kinematics(self._jacobians, self._full_mass, data.qpos, data.qvel,
+                                                            data.xpos, data.xmat, self.dofs, self._qpos, self.bodies,
+                                                            self._free_above, self._free_below))
 
 
 @numba.njit(cache=True)
-def _twist_maps(jacobians, full_mass, qpos, qvel, dofs, qpos_index, free_above, free_below, rcond=1e-10):
-    """T_L = J_L M⁻¹Jᵀ (J M⁻¹ Jᵀ)⁺, d_L = J_L q̇ − T_L J q̇ and J q̇ for all links at once (the module docstring).
+def _link_kinematics(jacobians, full_mass, qpos, qvel, xpos, xmat, dofs, qpos_index, bodies, free_above, free_below,
+                     rcond=1e-10):
+    """The links' poses, T_L = J_L M⁻¹Jᵀ (J M⁻¹ Jᵀ)⁺, d_L = J_L q̇ − T_L J q̇ and J q̇ for all links at once (the module
+    docstring): :class:`LinkKinematics`'s arrays, in its order.
 
-    ``jacobians``: row 0 the EE site's 6×nv Jacobian, row 1 + i link i's; ``full_mass``: the nv × nv inertia;
-    ``dofs``, ``qpos_index``: the arm joints' columns and positions. A joint at its limit does not move on (the
-    elbow of a stretched Panda): the map uses the others. The pseudo-inverse (as OSC_POSE uses) keeps singular
-    configurations (and arms with fewer than 6 joints) finite: eigenvalues below ``rcond``·max are dropped.
+    ``jacobians``: row 0 the EE site's 6×nv Jacobian, row 1 + i link i's (body ``bodies[i]``); ``full_mass``: the
+    nv × nv inertia; ``dofs``, ``qpos_index``: the arm joints' columns and positions. A joint at its limit does not
+    move on (the elbow of a stretched Panda): the map uses the others. The pseudo-inverse (as OSC_POSE uses) keeps
+    singular configurations (and arms with fewer than 6 joints) finite: eigenvalues below ``rcond``·max are dropped.
 
     BLAS sums in an order that can depend on the operands' memory layout: the EE Jacobian in F order and the
     links' in C order, as in the numpy form this replaced, give bit for bit the values recorded with this model
@@ -292,10 +292,13 @@ def _twist_maps(jacobians, full_mass, qpos, qvel, dofs, qpos_index, free_above, 
     ee_twist = jacobian @ joint_velocity
     twist_maps = np.empty((links, 6, 6))
     drift = np.empty((links, 6))
+    positions, rotations = np.empty((links, 3)), np.empty((links, 3, 3))
     for link in range(links):
         twist_maps[link] = (used_links[link] @ inverse_mass_jt) @ pseudo_inverse
         drift[link] = link_jacobians[link] @ joint_velocity - twist_maps[link] @ ee_twist
-    return twist_maps, drift, ee_twist
+        positions[link] = xpos[bodies[link]]
+        rotations[link] = xmat[bodies[link]].reshape(3, 3)
+    return positions, rotations, twist_maps, drift, ee_twist
 
 
 def _named_id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str, label: str) -> int:
