@@ -73,7 +73,7 @@ def ghost_obstacle(scene) -> tuple[np.ndarray, np.ndarray]:
 def clearance_run(env: gym.Env, episode: int) -> dict:
     """One bare expert episode with its active obstacle a ghost: the robot-obstacle distance after every step."""
     scene = env.unwrapped.scene
-    model, data = scene.sim.model._model, scene.sim.data._data
+    model = scene.sim.model._model
     contype, conaffinity = model.geom_contype.copy(), model.geom_conaffinity.copy()
     obs, info = env.reset(options={"episode": episode})
     robot, obstacle = ghost_obstacle(scene)

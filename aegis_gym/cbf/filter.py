@@ -75,7 +75,7 @@ from aegis_gym.cbf.barrier import pair_terms, shape_entries
 from aegis_gym.cbf.qp import least_violation, problem_lists, solve_motion_rows, solve_rows
 from aegis_gym.geometry import Ellipsoid
 from aegis_gym.checks import finite_array, positive_float, value_text
-from aegis_gym.geometry.rotations import quat_to_matrix, quat_to_matrix_entries
+from aegis_gym.geometry.rotations import quat_to_matrix_entries
 
 __all__ = [
     "DEFAULT_EE_OFFSET",
