@@ -61,10 +61,10 @@ the solver fails, the filter stops the motion (zero translation and rotation, gr
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 from operator import is_, mul
 from typing import NamedTuple
 
