@@ -155,3 +155,59 @@ def test_held_object_needs_both_fingers():
     assert held_object(np.array([[0, 2], [4, 1]]), left, right, owner) == -1  # different objects per finger
     assert held_object(np.array([[0, 3], [4, 1], [1, 2]]), left, right, owner) == 1
     assert held_object(np.array([[2, 0], [1, 2], [0, 3], [3, 1], [4, 1]]), left, right, owner) == 1  # most contacts
+
+
+def arm_among_other_dofs() -> tuple[mujoco.MjModel, mujoco.MjData]:
+    """:func:`seven_dof_arm` after a free box (dofs 0-5) and with two finger slides under its last link: the arm's
+    dofs are a block in the middle, and its inertia entries are a part of the sparse ``qM``."""
+    model = mujoco.MjModel.from_xml_string(_arm_xml_with_box_and_fingers())
+    return model, mujoco.MjData(model)
+
+
+def _arm_xml_with_box_and_fingers() -> str:
+    xml = ("<mujoco><worldbody><body name='box' pos='1 0 0.1'><freejoint/><geom type='box' size='0.05 0.05 0.05'/>"
+           "</body>")
+    close = ""
+    for index, axis in enumerate(AXES, start=1):
+        xml += (f"<body name='link{index}' pos='0 0 {0.0 if index == 1 else 0.12}'>"
+                f"<joint name='joint{index}' type='hinge' axis='{axis}' damping='1'/>"
+                f"<geom type='capsule' fromto='0 0 0 0 0 0.12' size='0.03' mass='1'/>")
+        close += "</body>"
+    fingers = "".join(f"<body name='finger{side}' pos='0 {0.02 * sign} 0.14'><joint name='slide{side}' type='slide' "
+                      f"axis='0 1 0'/><geom type='box' size='0.01 0.01 0.02' mass='0.1'/></body>"
+                      for side, sign in (("l", 1), ("r", -1)))
+    return xml + "<site name='ee' pos='0 0 0.15'/>" + fingers + close + "</worldbody></mujoco>"
+
+
+def test_the_compiled_maps_equal_the_dense_numpy_maths_on_mujocos_jacobians_and_inertia():
+    model, data = arm_among_other_dofs()
+    rng = np.random.default_rng(7)
+    arm = ArmKinematics(model, data, "ee", JOINTS, LINKS)
+    dofs = arm.dofs
+    assert dofs.min() == 6 and model.nv == 15  # the box's six dofs first, the fingers' two after the arm's
+    for _ in range(5):
+        data.qpos[7:14], data.qvel[:] = rng.uniform(-1.2, 1.2, 7), rng.normal(size=model.nv)
+        mujoco.mj_forward(model, data)
+        kinematics = arm.compute()
+        jacobians = []
+        for body in [None] + [model.body(link).id for link in LINKS]:
+            jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+            if body is None:
+                mujoco.mj_jacSite(model, data, jacp, jacr, model.site("ee").id)
+            else:
+                mujoco.mj_jacBody(model, data, jacp, jacr, body)
+            jacobians.append(np.vstack([jacp, jacr])[:, dofs])
+        mass = np.zeros((model.nv, model.nv))
+        mujoco.mj_fullM(model, mass, data.qM)
+        inverse_mass_jt = np.linalg.solve(mass[np.ix_(dofs, dofs)], jacobians[0].T)
+        values, vectors = np.linalg.eigh(jacobians[0] @ inverse_mass_jt)
+        kept = values > 1e-10 * values[-1]
+        pseudo_inverse = (vectors[:, kept] / values[kept]) @ vectors[:, kept].T
+        ee_twist = jacobians[0] @ data.qvel[dofs]
+        np.testing.assert_allclose(kinematics.ee_twist, ee_twist, rtol=0, atol=1e-13)
+        for index, jacobian in enumerate(jacobians[1:]):
+            twist_map = jacobian @ inverse_mass_jt @ pseudo_inverse
+            scale = 1e-10 * (1.0 + np.abs(twist_map).max())  # rounding, amplified by the pose's conditioning
+            np.testing.assert_allclose(kinematics.twist_maps[index], twist_map, rtol=0, atol=scale)
+            np.testing.assert_allclose(kinematics.drift[index], jacobian @ data.qvel[dofs] - twist_map @ ee_twist,
+                                       rtol=0, atol=scale * (1.0 + np.abs(ee_twist).max()))

@@ -202,4 +202,4 @@ def _find_pack(top: Path) -> Path:
     for bddl in sorted(top.rglob("bddl_files")):
         if (bddl / "safelibero_spatial").is_dir() and (bddl.parent / "init_files").is_dir():
             return bddl.parent
-    raise DataPackError(f"the archive holds no SafeLIBERO pack (no bddl_files/safelibero_spatial beside init_files/)")
+    raise DataPackError("the archive holds no SafeLIBERO pack (no bddl_files/safelibero_spatial beside init_files/)")

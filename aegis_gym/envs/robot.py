@@ -29,6 +29,7 @@ further, and a map that counts on it predicts forearm motions the arm never make
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -224,12 +225,16 @@ class ArmKinematics:
         self.names = tuple(links)
         self._body_ids = [_named_id(model, mujoco.mjtObj.mjOBJ_BODY, name, "body") for name in self.names]
         self.bodies = np.array(self._body_ids, dtype=np.int64)
-        # Row 0: the EE site's [linear; angular] 6×nv Jacobian, row 1 + i: link i's. MuJoCo fills each row's two
-        # halves in place; one take then gathers the arm's columns of all of them.
-        self._jacobians = np.zeros((1 + len(self.bodies), 6, model.nv))
-        self._halves = [(rows[:3], rows[3:]) for rows in self._jacobians]
-        self._full_mass = np.zeros((model.nv, model.nv))
-        self._mass_rows, self._mass_cols = np.ix_(self.dofs, self.dofs)
+        # Row 0 the EE site's body, row 1 + i link i's: which arm dofs move it (its dof ancestor chain, as mj_jac walks
+        # it), and the subtree whose centre of mass the Jacobians are taken about (mj_jac's offset).
+        site_body = int(model.site_bodyid[self.site])
+        chains = [_dof_chain(model, body) for body in (site_body, *self._body_ids)]
+        self._chain = np.array([[dof in chain for dof in self.dofs.tolist()] for chain in chains], dtype=np.bool_)
+        self._roots = np.array([int(model.body_rootid[body]) for body in (site_body, *self._body_ids)], dtype=np.int64)
+        self._mass_address = _mass_addresses(model, self.dofs)
+        # views into ``data``'s buffers (fixed for its lifetime), so that each compute reads them without a lookup
+        self._state = (data.cdof, data.subtree_com, data.site_xpos[self.site], data.xpos, data.xmat, data.qM,
+                       data.qpos, data.qvel)
 
     def poses(self) -> tuple[np.ndarray, np.ndarray]:
         """(n, 3) positions and (n, 3, 3) rotations of the links (cheap: no Jacobian)."""
@@ -238,67 +243,184 @@ class ArmKinematics:
 
     def compute(self) -> LinkKinematics:
         """The links' poses, twist maps and drift at the current ``data``."""
-        model, data, halves = self.model, self.data, self._halves
-        mujoco.mj_jacSite(model, data, *halves[0], self.site)
-        for (linear, angular), body in zip(halves[1:], self._body_ids):
-            mujoco.mj_jacBody(model, data, linear, angular, body)
-        mujoco.mj_fullM(model, self._full_mass, data.qM)
-        return LinkKinematics(self.names, *_link_kinematics(self._jacobians, self._full_mass, data.qpos, data.qvel,
-                                                            data.xpos, data.xmat, self.dofs, self._qpos, self.bodies,
-                                                            self._free_above, self._free_below))
+        return LinkKinematics(self.names, *_link_kinematics(*self._state, self.dofs, self._qpos, self.bodies, self._chain,
+                                                            self._roots, self._mass_address, self._free_above,
+                                                            self._free_below))
+
+
+def _dof_chain(model: mujoco.MjModel, body: int) -> set[int]:
+    """The dofs that move ``body``: its nearest body with dofs and up the dof parents (``mj_jac``'s walk)."""
+    while body and not model.body_dofnum[body]:
+        body = int(model.body_parentid[body])
+    if not body:
+        return set()
+    dof, chain = int(model.body_dofadr[body] + model.body_dofnum[body] - 1), set()
+    while dof >= 0:
+        chain.add(dof)
+        dof = int(model.dof_parentid[dof])
+    return chain
+
+
+def _mass_addresses(model: mujoco.MjModel, dofs: np.ndarray) -> np.ndarray:
+    """(n, n) index into the sparse inertia ``qM`` of each entry M[dofs[i], dofs[j]] (-1: structurally zero).
+
+    ``qM`` stores row i's entries from the diagonal out along the dof ancestors: M[i, i] at ``dof_Madr[i]``, then
+    M[i, parent(i)], M[i, parent(parent(i))], … (what ``mj_fullM`` expands)."""
+    address = {}
+    for dof in range(model.nv):
+        ancestor, index = dof, int(model.dof_Madr[dof])
+        while ancestor >= 0:
+            address[dof, ancestor] = address[ancestor, dof] = index
+            ancestor, index = int(model.dof_parentid[ancestor]), index + 1
+    return np.array([[address.get((i, j), -1) for j in dofs.tolist()] for i in dofs.tolist()], dtype=np.int64)
 
 
 @numba.njit(cache=True)
-def _link_kinematics(jacobians, full_mass, qpos, qvel, xpos, xmat, dofs, qpos_index, bodies, free_above, free_below,
-                     rcond=1e-10):
+def _link_kinematics(cdof, subtree_com, site_position, xpos, xmat, qM, qpos, qvel, dofs, qpos_index, bodies, chain,
+                     roots, mass_address, free_above, free_below, rcond=1e-10):
     """The links' poses, T_L = J_L M⁻¹Jᵀ (J M⁻¹ Jᵀ)⁺, d_L = J_L q̇ − T_L J q̇ and J q̇ for all links at once (the module
-    docstring): :class:`LinkKinematics`'s arrays, in its order.
+    docstring): :class:`LinkKinematics`'s arrays, in its order, in small loops that read only the arm's entries.
 
-    ``jacobians``: row 0 the EE site's 6×nv Jacobian, row 1 + i link i's (body ``bodies[i]``); ``full_mass``: the
-    nv × nv inertia; ``dofs``, ``qpos_index``: the arm joints' columns and positions. A joint at its limit does not
-    move on (the elbow of a stretched Panda): the map uses the others. The pseudo-inverse (as OSC_POSE uses) keeps
-    singular configurations (and arms with fewer than 6 joints) finite: eigenvalues below ``rcond``·max are dropped.
-
-    BLAS sums in an order that can depend on the operands' memory layout: the EE Jacobian in F order and the
-    links' in C order, as in the numpy form this replaced, give bit for bit the values recorded with this model
-    so far (numba's BLAS and LAPACK are OpenBLAS too).
+    The Jacobians are ``mj_jac``'s (row 0 the EE site's, row 1 + i link i's, body ``bodies[i]``): per arm dof on the
+    body's ``chain``, the angular part of ``cdof`` and its linear part plus ω × (point − ``subtree_com[root]``). M is
+    the arm's block of the sparse ``qM`` (``mass_address``). A joint at its limit does not move on (the elbow of a
+    stretched Panda): the map uses the others. M⁻¹Jᵀ comes from a Cholesky factor; the pseudo-inverse (as OSC_POSE
+    uses) from a Jacobi eigendecomposition of J M⁻¹ Jᵀ, dropping eigenvalues below ``rcond``·max, so singular
+    configurations (and arms with fewer than 6 joints) stay finite.
     """
-    links, count = jacobians.shape[0] - 1, dofs.size
-    arm = np.empty((links + 1, 6, count))
+    links, count = bodies.size, dofs.size
+    arm = np.zeros((links + 1, 6, count))
+    for body in range(links + 1):
+        point = site_position if body == 0 else xpos[bodies[body - 1]]
+        com = subtree_com[roots[body]]
+        o0, o1, o2 = point[0] - com[0], point[1] - com[1], point[2] - com[2]
+        for column in range(count):
+            if chain[body, column]:
+                motion = cdof[dofs[column]]
+                w0, w1, w2 = motion[0], motion[1], motion[2]
+                arm[body, 0, column] = motion[3] + (w1 * o2 - w2 * o1)
+                arm[body, 1, column] = motion[4] + (w2 * o0 - w0 * o2)
+                arm[body, 2, column] = motion[5] + (w0 * o1 - w1 * o0)
+                arm[body, 3, column], arm[body, 4, column], arm[body, 5, column] = w0, w1, w2
+    free = np.empty(count, dtype=np.int64)
+    used = 0
+    for column in range(count):
+        angle = qpos[qpos_index[column]]
+        if free_above[column] < angle < free_below[column]:
+            free[used] = column
+            used += 1
+    # Cholesky factor of the free joints' inertia, then X = M⁻¹Jᵀ (used × 6)
+    factor = np.zeros((used, used))
+    for i in range(used):
+        for j in range(i + 1):
+            address = mass_address[free[i], free[j]]
+            total = qM[address] if address >= 0 else 0.0
+            for k in range(j):
+                total -= factor[i, k] * factor[j, k]
+            factor[i, j] = math.sqrt(total) if i == j else total / factor[j, j]
+    solved = np.empty((used, 6))
+    for row in range(6):
+        for i in range(used):
+            total = arm[0, row, free[i]]
+            for k in range(i):
+                total -= factor[i, k] * solved[k, row]
+            solved[i, row] = total / factor[i, i]
+        for i in range(used - 1, -1, -1):
+            total = solved[i, row]
+            for k in range(i + 1, used):
+                total -= factor[k, i] * solved[k, row]
+            solved[i, row] = total / factor[i, i]
+    operational = np.empty((6, 6))  # J M⁻¹ Jᵀ, symmetric positive semi-definite
+    for i in range(6):
+        for j in range(i + 1):
+            total = 0.0
+            for k in range(used):
+                total += arm[0, i, free[k]] * solved[k, j]
+            operational[i, j] = operational[j, i] = total
+    pseudo_inverse = _symmetric_pseudo_inverse(operational, rcond)
+    joint_velocity = np.empty(count)
+    for column in range(count):
+        joint_velocity[column] = qvel[dofs[column]]
+    twists = np.zeros((links + 1, 6))  # J q̇ of the EE (row 0) and of each link
     for body in range(links + 1):
         for row in range(6):
+            total = 0.0
             for column in range(count):
-                arm[body, row, column] = jacobians[body, row, dofs[column]]
-    jacobian, link_jacobians = np.asfortranarray(arm[0]), arm[1:]
-    free = np.nonzero((qpos[qpos_index] > free_above) & (qpos[qpos_index] < free_below))[0]
-    used = free.size
-    mass = np.empty((used, used))
-    used_jacobian = np.empty((used, 6)).T  # F order
-    used_links = np.empty((links, 6, used))
-    for i in range(used):
-        for j in range(used):
-            mass[i, j] = full_mass[dofs[free[i]], dofs[free[j]]]
-        used_jacobian[:, i] = jacobian[:, free[i]]
-        used_links[:, :, i] = link_jacobians[:, :, free[i]]
-    inverse_mass_jt = np.ascontiguousarray(np.linalg.solve(mass, used_jacobian.T))  # M⁻¹Jᵀ, (n, 6)
-    operational = used_jacobian @ inverse_mass_jt  # J M⁻¹ Jᵀ (6, 6), symmetric positive semi-definite
-    values, vectors = np.linalg.eigh(operational)
-    kept = np.nonzero(values > rcond * values[-1])[0]
-    basis = np.empty((6, kept.size))
-    for k in range(kept.size):
-        basis[:, k] = vectors[:, kept[k]]
-    pseudo_inverse = (basis / values[kept]) @ basis.T
-    joint_velocity = qvel[dofs]
-    ee_twist = jacobian @ joint_velocity
-    twist_maps = np.empty((links, 6, 6))
-    drift = np.empty((links, 6))
+                total += arm[body, row, column] * joint_velocity[column]
+            twists[body, row] = total
+    twist_maps, drift = np.empty((links, 6, 6)), np.empty((links, 6))
     positions, rotations = np.empty((links, 3)), np.empty((links, 3, 3))
+    through = np.empty(6)
     for link in range(links):
-        twist_maps[link] = (used_links[link] @ inverse_mass_jt) @ pseudo_inverse
-        drift[link] = link_jacobians[link] @ joint_velocity - twist_maps[link] @ ee_twist
-        positions[link] = xpos[bodies[link]]
-        rotations[link] = xmat[bodies[link]].reshape(3, 3)
-    return positions, rotations, twist_maps, drift, ee_twist
+        jacobian = arm[link + 1]
+        for row in range(6):
+            for j in range(6):  # (J_L M⁻¹Jᵀ)[row, j]
+                total = 0.0
+                for k in range(used):
+                    total += jacobian[row, free[k]] * solved[k, j]
+                through[j] = total
+            for j in range(6):
+                total = 0.0
+                for k in range(6):
+                    total += through[k] * pseudo_inverse[k, j]
+                twist_maps[link, row, j] = total
+            total = twists[link + 1, row]
+            for k in range(6):
+                total -= twist_maps[link, row, k] * twists[0, k]
+            drift[link, row] = total
+        for axis in range(3):
+            positions[link, axis] = xpos[bodies[link], axis]
+            for j in range(3):
+                rotations[link, axis, j] = xmat[bodies[link], 3 * axis + j]
+    return positions, rotations, twist_maps, drift, twists[0].copy()
+
+
+@numba.njit(cache=True)
+def _symmetric_pseudo_inverse(matrix, rcond, sweeps=30):
+    """Pseudo-inverse of a symmetric positive semi-definite matrix: cyclic Jacobi rotations to its eigenvectors,
+    eigenvalues at most ``rcond`` · the largest dropped (numpy's ``eigh`` route, without LAPACK's call overhead)."""
+    size = matrix.shape[0]
+    a = matrix.copy()
+    vectors = np.eye(size)
+    for _ in range(sweeps):
+        off = 0.0
+        for p in range(size):
+            for q in range(p + 1, size):
+                off += a[p, q] * a[p, q]
+        if off == 0.0:
+            break
+        for p in range(size):
+            for q in range(p + 1, size):
+                apq = a[p, q]
+                negligible = 100.0 * abs(apq)
+                if abs(a[p, p]) + negligible == abs(a[p, p]) and abs(a[q, q]) + negligible == abs(a[q, q]):
+                    a[p, q] = a[q, p] = 0.0  # below the diagonal's last bit (Numerical Recipes' test)
+                    continue
+                theta = (a[q, q] - a[p, p]) / (2.0 * apq)
+                t = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(size):  # A ← A·R, then Rᵀ·A: rows/columns p and q
+                    akp, akq = a[k, p], a[k, q]
+                    a[k, p], a[k, q] = c * akp - s * akq, s * akp + c * akq
+                for k in range(size):
+                    apk, aqk = a[p, k], a[q, k]
+                    a[p, k], a[q, k] = c * apk - s * aqk, s * apk + c * aqk
+                for k in range(size):
+                    vkp, vkq = vectors[k, p], vectors[k, q]
+                    vectors[k, p], vectors[k, q] = c * vkp - s * vkq, s * vkp + c * vkq
+    largest = 0.0
+    for k in range(size):
+        largest = max(largest, a[k, k])
+    inverse = np.zeros((size, size))
+    for k in range(size):
+        value = a[k, k]
+        if value > rcond * largest:
+            for i in range(size):
+                scaled = vectors[i, k] / value
+                for j in range(size):
+                    inverse[i, j] += scaled * vectors[j, k]
+    return inverse
 
 
 def _named_id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str, label: str) -> int:

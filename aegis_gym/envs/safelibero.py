@@ -685,16 +685,16 @@ class SafeLiberoScene:
             context.gl_ctx.make_current()
 
     def body_position(self, name: str) -> np.ndarray:
-        return np.array(self.sim.data.xpos[self._root_body[name]], dtype=np.float64)
+        return np.array(self._data.xpos[self._root_body[name]], dtype=np.float64)
 
     def object_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """``object_poses()[name]`` without reading every object's pose (the carried object's, each step)."""
-        data, body = self.sim.data, self._root_body[name]
+        data, body = self._data, self._root_body[name]
         return data.xpos[body].copy(), data.xquat[body][[1, 2, 3, 0]]
 
     # ------------------------------------------------------------------ SceneInterface
     def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        data = self.sim.data
+        data = self._data  # MuJoCo's own MjData: robosuite's wrapper forwards each attribute through Python
         w, x, y, z = data.xquat[self._eef_body]
         return np.array(data.site_xpos[self._eef_site], dtype=np.float64), np.array([x, y, z, w], dtype=np.float64)
 
@@ -711,7 +711,7 @@ class SafeLiberoScene:
         }
 
     def object_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        data = self.sim.data
+        data = self._data
         positions, quats = data.xpos[self._root_bodies], data.xquat[self._root_bodies][:, [1, 2, 3, 0]]  # fresh copies
         return dict(zip(self._root_body, zip(positions, quats)))
 
@@ -854,7 +854,7 @@ class SafeLiberoScene:
             upper, lower = (a, b) if centre_z[a] > centre_z[b] else (b, a)
             votes[upper, lower] = votes.get((upper, lower), 0) + 1
         support: dict[str, str] = {}
-        for (upper, lower), count in sorted(votes.items(), key=lambda item: -item[1]):
+        for (upper, lower), _ in sorted(votes.items(), key=lambda item: -item[1]):
             support.setdefault(self._movable[upper], self._movable[lower])
         return support
 
