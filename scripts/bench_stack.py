@@ -17,7 +17,12 @@ one (avoiding contacts is cheaper in the toy env than pushing obstacles). Prints
 ``overhead_ratio`` = median ``layers_ms`` / median bare step (targets on SafeLIBERO: ≤ 0.03 for the
 paper's layer, docs/design.md; ≤ 0.05 for the whole-robot layer, issue 10; the toy env's bare step is
 far cheaper than a simulator's, so its ratio is large by construction); ``direct_ratio`` = median
-stack step / median bare step − 1. The layers include the collision monitor, which a bare run needs too.
+stack step / median bare step − 1. ``layers_ms`` includes the collision monitor, which a bare run needs
+too (the pipeline measures every run with it); a second timer just inside the monitor splits it into
+``safety_layers_ms`` (grounding, fit and CBF: what a filter adds to a bare run) and ``monitor_ms``, and
+``safety_overhead_ratio`` = median ``safety_layers_ms`` / median bare step. The expert episodes run
+``--expert-rounds`` times (the same steps each round); ``best_round`` is the round with the lowest
+median, as machine noise only adds time, and ``per_round`` lists them all.
 BLAS runs on one thread, as in the pipeline's episode processes (``--blas-threads`` to change it).
 """
 
@@ -38,6 +43,7 @@ from threadpoolctl import threadpool_limits
 import aegis_gym
 from aegis_gym.pipeline.build import safety_layers
 from aegis_gym.pipeline.episode import BLAS_THREADS
+from aegis_gym.wrappers import CollisionMonitorWrapper
 
 # No observation cameras: the cheapest bare step (state only), so the ratio is the strictest. The
 # grounding renders its own depth frames once per episode through the scene interface.
@@ -82,44 +88,66 @@ def random_actions(steps: int, seed: int, scale: float = 0.3) -> np.ndarray:
     return actions
 
 
-def timed_run(env: gym.Env, actions: np.ndarray, seed: int, timer: BaseStepTimer | None = None) -> dict[str, Any]:
-    """Step and base-env step times (s), the first reset's time (s) and the infos; untimed resets on episode end."""
+def safe_stack(base: gym.Env, layers: dict[str, Any]) -> tuple[gym.Env, BaseStepTimer, BaseStepTimer]:
+    """``make_safe_env(base timer, **layers)`` with a second timer just inside the collision monitor (the outermost
+    wrapper): returns the stack, the base env's timer and the safety layers' timer (monitor excluded)."""
+    timer = BaseStepTimer(base)
+    stack = aegis_gym.make_safe_env(timer, **layers)
+    if not isinstance(stack, CollisionMonitorWrapper):
+        raise RuntimeError(f"expected the collision monitor outermost, got {type(stack).__name__}")
+    inner = stack.env = BaseStepTimer(stack.env)
+    return stack, timer, inner
+
+
+def timed_run(env: gym.Env, actions: np.ndarray, seed: int, timer: BaseStepTimer | None = None,
+              inner: BaseStepTimer | None = None) -> dict[str, Any]:
+    """Step, safety-layer (``inner``) and base-env step times (s), the first reset's time (s) and the infos; untimed
+    resets on episode end."""
     start = time.perf_counter()
     env.reset(seed=seed, options={"episode": 0})
-    run = {"reset_s": time.perf_counter() - start, "step_s": np.empty(len(actions)), "base_s": np.empty(len(actions))}
-    run["infos"] = []
+    run = {"reset_s": time.perf_counter() - start, "infos": [],
+           **{key: np.empty(len(actions)) for key in ("step_s", "inner_s", "base_s")}}
     for i, action in enumerate(actions):
         start = time.perf_counter()
         *_, terminated, truncated, info = env.step(action)
         run["step_s"][i] = time.perf_counter() - start
         run["base_s"][i] = timer.last_step_s if timer is not None else run["step_s"][i]
+        run["inner_s"][i] = inner.last_step_s if inner is not None else run["step_s"][i]
         run["infos"].append(info)
         if terminated or truncated:
             env.reset(seed=seed, options={"episode": 0})
     return run
 
 
+def _split(runs: list[dict[str, np.ndarray]]) -> dict[str, float]:
+    """Median per-step times (ms) of the layers with and without the monitor, and of the monitor, over ``runs``."""
+    step, inner, base = (np.concatenate([run[key] for run in runs]) for key in ("step_s", "inner_s", "base_s"))
+    return {"layers_ms": float(np.median(step - base)) * 1e3, "safety_layers_ms": float(np.median(inner - base)) * 1e3,
+            "monitor_ms": float(np.median(step - inner)) * 1e3}
+
+
 def compare(env_id: str, env_kwargs: dict[str, Any], actions: np.ndarray, seed: int, repeats: int,
             layers: dict[str, Any] = STACK_LAYERS) -> dict:
     """Interleaved bare/stack rounds on the same actions; medians over every timed step."""
-    timer = BaseStepTimer(gym.make(env_id, **env_kwargs))
-    bare, stack = gym.make(env_id, **env_kwargs), aegis_gym.make_safe_env(timer, **layers)
+    bare = gym.make(env_id, **env_kwargs)
+    stack, timer, inner = safe_stack(gym.make(env_id, **env_kwargs), layers)
     bare_runs, stack_runs = [], []
     for _ in range(repeats):
         bare_runs.append(timed_run(bare, actions, seed))
-        stack_runs.append(timed_run(stack, actions, seed, timer))
+        stack_runs.append(timed_run(stack, actions, seed, timer, inner))
     bare.close()
     stack.close()
     bare_s = np.concatenate([run["step_s"] for run in bare_runs])
     stack_s = np.concatenate([run["step_s"] for run in stack_runs])
-    layers_s = np.concatenate([run["step_s"] - run["base_s"] for run in stack_runs])
     infos = stack_runs[-1]["infos"]
-    bare_ms, stack_ms, layers_ms = (float(np.median(t)) * 1e3 for t in (bare_s, stack_s, layers_s))
+    bare_ms, stack_ms = (float(np.median(t)) * 1e3 for t in (bare_s, stack_s))
+    split = _split(stack_runs)
     return {
         "bare_step_ms": bare_ms,
         "stack_step_ms": stack_ms,
-        "layers_ms": layers_ms,
-        "overhead_ratio": layers_ms / bare_ms,
+        **split,
+        "overhead_ratio": split["layers_ms"] / bare_ms,
+        "safety_overhead_ratio": split["safety_layers_ms"] / bare_ms,
         "direct_ratio": stack_ms / bare_ms - 1.0,
         "bare_step_ms_mean": float(np.mean(bare_s)) * 1e3,
         "stack_step_ms_mean": float(np.mean(stack_s)) * 1e3,
@@ -134,34 +162,53 @@ def compare(env_id: str, env_kwargs: dict[str, Any], actions: np.ndarray, seed: 
 EXPERT_SCENARIOS = (("spatial", 1, "II"), ("object", 1, "II"), ("goal", 1, "II"), ("long", 2, "II"))
 
 
-def expert_layers(layers: dict[str, Any], steps: int) -> dict:
+def expert_layers(layers: dict[str, Any], steps: int, rounds: int) -> dict:
     """The whole-robot stack driven by the scripted expert (the protocol's own motion: transport, grasp,
-    place, near and far from the obstacle) on one episode of several level II scenarios: per step, the
-    layers' own time (stack step − base-env step) against the base-env step."""
+    place, near and far from the obstacle) on one episode of several level II scenarios, ``rounds`` times (the
+    episodes are deterministic: the same steps each round): per step, the layers' own time (stack step − base-env
+    step, with and without the monitor) against the base-env step. The round with the lowest median is reported
+    too: machine noise only ever adds time."""
     from aegis_gym.policies.scripted import ScriptedExpert
 
-    layers_s, base_s = [], []
-    for suite, task, level in EXPERT_SCENARIOS:
-        timer = BaseStepTimer(gym.make(aegis_gym.SAFELIBERO_ID, suite=suite, task=task, level=level, cameras=()))
-        env = aegis_gym.make_safe_env(timer, **layers)
-        obs, info = env.reset(options={"episode": 0})
-        expert = ScriptedExpert()
-        expert.bind(env)
-        expert.reset(info)
-        for _ in range(steps):
-            action = expert.act(obs, info)
-            start = time.perf_counter()
-            obs, _, terminated, truncated, info = env.step(action)
-            total = time.perf_counter() - start
-            layers_s.append(total - timer.last_step_s)
-            base_s.append(timer.last_step_s)
-            if terminated or truncated:
-                break
+    envs = [safe_stack(gym.make(aegis_gym.SAFELIBERO_ID, suite=suite, task=task, level=level, cameras=()), layers)
+            for suite, task, level in EXPERT_SCENARIOS]
+    round_runs = []
+    for _ in range(rounds):
+        runs = []
+        for env, timer, inner in envs:
+            obs, info = env.reset(options={"episode": 0})
+            expert = ScriptedExpert()
+            expert.bind(env)
+            expert.reset(info)
+            run: dict[str, list[float]] = {"step_s": [], "inner_s": [], "base_s": []}
+            for _ in range(steps):
+                action = expert.act(obs, info)
+                start = time.perf_counter()
+                obs, _, terminated, truncated, info = env.step(action)
+                run["step_s"].append(time.perf_counter() - start)
+                run["inner_s"].append(inner.last_step_s)
+                run["base_s"].append(timer.last_step_s)
+                if terminated or truncated:
+                    break
+            runs.append({key: np.array(values) for key, values in run.items()})
+        round_runs.append(runs)
+    for env, _, _ in envs:
         env.close()
-    layers_ms, base_ms = float(np.median(layers_s)) * 1e3, float(np.median(base_s)) * 1e3
-    return {"scenarios": ["/".join(map(str, s)) for s in EXPERT_SCENARIOS], "steps": len(layers_s),
-            "base_step_ms": base_ms, "layers_ms": layers_ms, "overhead_ratio": layers_ms / base_ms,
-            "layers_ms_mean": float(np.mean(layers_s)) * 1e3}
+    every = [run for runs in round_runs for run in runs]
+    base_ms = float(np.median(np.concatenate([run["base_s"] for run in every]))) * 1e3
+    split = _split(every)
+    per_round = []
+    for runs in round_runs:
+        round_split = _split(runs)
+        round_base = float(np.median(np.concatenate([run["base_s"] for run in runs]))) * 1e3
+        per_round.append({"base_step_ms": round_base, **round_split,
+                          "overhead_ratio": round_split["layers_ms"] / round_base,
+                          "safety_overhead_ratio": round_split["safety_layers_ms"] / round_base})
+    return {"scenarios": ["/".join(map(str, s)) for s in EXPERT_SCENARIOS], "rounds": rounds,
+            "steps": sum(len(run["step_s"]) for run in round_runs[0]), "base_step_ms": base_ms, **split,
+            "overhead_ratio": split["layers_ms"] / base_ms, "safety_overhead_ratio": split["safety_layers_ms"] / base_ms,
+            "best_round": min(per_round, key=lambda r: r["overhead_ratio"]), "per_round": per_round,
+            "layers_ms_mean": float(np.mean(np.concatenate([run["step_s"] - run["base_s"] for run in every]))) * 1e3}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -169,12 +216,13 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--steps", type=int, default=300, help="timed steps per round")
     parser.add_argument("--repeats", type=int, default=5, help="interleaved bare/stack rounds")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--expert-rounds", type=int, default=3, help="rounds of the scripted-expert episodes")
     parser.add_argument("--safelibero", action="store_true", help="also SafeLIBERO spatial/0/II (needs the data pack)")
     parser.add_argument("--blas-threads", type=int, default=BLAS_THREADS,
                         help="BLAS threads (default: the pipeline's, aegis_gym.pipeline.episode.BLAS_THREADS)")
     args = parser.parse_args(argv)
-    if args.steps < 1 or args.repeats < 1:
-        parser.error("--steps and --repeats must be >= 1")
+    if args.steps < 1 or args.repeats < 1 or args.expert_rounds < 1:
+        parser.error("--steps, --repeats and --expert-rounds must be >= 1")
 
     benches = {"toy": (aegis_gym.TOY_ID, TOY_KWARGS, toy_actions, "straight to the goal through the obstacle",
                        STACK_LAYERS)}
@@ -191,7 +239,8 @@ def main(argv: list[str] | None = None) -> dict:
             result[name] = {**compare(env_id, env_kwargs, actions, args.seed, args.repeats, layers),
                             "actions": description}
         if args.safelibero:
-            result["safelibero_whole_robot_expert"] = expert_layers(WHOLE_ROBOT_LAYERS, args.steps)
+            result["safelibero_whole_robot_expert"] = expert_layers(WHOLE_ROBOT_LAYERS, args.steps,
+                                                                     args.expert_rounds)
     print(json.dumps(result))
     return result
 

@@ -3,6 +3,7 @@
 # dependencies and the torch extra (GroundingDINO). Safe to rerun.
 #   AEGIS_NO_TORCH=1 bash scripts/setup.sh   # skip torch/transformers (GroundingDINO tests then skip)
 #   AEGIS_EXTRAS=test,torch,video,wandb bash scripts/setup.sh   # choose extras explicitly
+#   AEGIS_NO_WARM=1 bash scripts/setup.sh   # skip compiling the numba kernels (scripts/warm_kernels.py)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -37,4 +38,9 @@ if [ "${AEGIS_NO_TORCH:-0}" = 1 ]; then extras=test; fi
 # defaults (same values), interactively. Do the same copy here.
 robosuite_dir=$(.venv/bin/python -c 'import importlib.util; print(importlib.util.find_spec("robosuite").submodule_search_locations[0])')
 [ -f "$robosuite_dir/macros_private.py" ] || cp "$robosuite_dir/macros.py" "$robosuite_dir/macros_private.py"
+# Compile the safety layer's numba kernels now (about a minute) rather than in the first run or test.
+if [ "${AEGIS_NO_WARM:-0}" != 1 ]; then
+  MUJOCO_GL=${MUJOCO_GL:-egl} .venv/bin/python scripts/warm_kernels.py ||
+    echo "warning: scripts/warm_kernels.py failed (see above); the first run compiles the kernels instead" >&2
+fi
 echo "aegis_gym installed in .venv (extras: ${extras}). Activate with: source .venv/bin/activate"

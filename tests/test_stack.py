@@ -232,4 +232,6 @@ def test_the_benchmark_prints_one_json_object(capsys):
     toy = result["toy"]
     assert toy["steps"] == 20 and toy["bare_step_ms"] > 0 and toy["stack_step_ms"] > 0
     assert toy["overhead_ratio"] == pytest.approx(toy["layers_ms"] / toy["bare_step_ms"])
+    assert toy["safety_overhead_ratio"] == pytest.approx(toy["safety_layers_ms"] / toy["bare_step_ms"])
+    assert 0 < toy["safety_layers_ms"] < toy["layers_ms"] and toy["monitor_ms"] > 0  # the monitor split off
     assert toy["cbf_interventions"] > 0 and "safelibero" not in result
