@@ -15,7 +15,7 @@ one (avoiding contacts is cheaper in the toy env than pushing obstacles). Prints
                                                   # by the scripted expert on four level II scenarios
 
 ``overhead_ratio`` = median ``layers_ms`` / median bare step (targets on SafeLIBERO: ≤ 0.03 for the
-paper's layer, docs/design.md; ≤ 0.05 for the whole-robot layer, issue 10; the toy env's bare step is
+paper's layer, docs/wrappers.md; ≤ 0.05 for the whole-robot layer, issue 10; the toy env's bare step is
 far cheaper than a simulator's, so its ratio is large by construction); ``direct_ratio`` = median
 stack step / median bare step − 1. ``layers_ms`` includes the collision monitor, which a bare run needs
 too (the pipeline measures every run with it); a second timer just inside the monitor splits it into
