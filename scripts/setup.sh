@@ -40,6 +40,7 @@ robosuite_dir=$(.venv/bin/python -c 'import importlib.util; print(importlib.util
 [ -f "$robosuite_dir/macros_private.py" ] || cp "$robosuite_dir/macros.py" "$robosuite_dir/macros_private.py"
 # Compile the safety layer's numba kernels now (about a minute) rather than in the first run or test.
 if [ "${AEGIS_NO_WARM:-0}" != 1 ]; then
+  echo "compiling the safety layer's numba kernels (about a minute; AEGIS_NO_WARM=1 skips it)"
   MUJOCO_GL=${MUJOCO_GL:-egl} .venv/bin/python scripts/warm_kernels.py ||
     echo "warning: scripts/warm_kernels.py failed (see above); the first run compiles the kernels instead" >&2
 fi
