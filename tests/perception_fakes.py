@@ -141,6 +141,9 @@ class FakeScene:
     def object_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         return {name: (body.center.copy(), np.array([0.0, 0.0, 0.0, 1.0])) for name, (_, body) in self.obstacles.items()}
 
+    def object_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        return self.object_poses()[name]
+
     def camera_frame(self, camera: str, *, rgb: bool = False, segmentation: bool = False) -> CameraFrame:
         if camera not in self.cameras:
             raise ValueError(f"unknown camera {camera!r}")

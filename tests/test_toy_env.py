@@ -132,6 +132,10 @@ def test_straight_drive_through_the_obstacle_contacts_and_pushes_it_clear():
     moved = info["obstacle"]["position"] - start
     assert np.abs(moved).sum() > 0.001 and moved[2] == 0.0  # slid on the table
     np.testing.assert_array_equal(env.object_poses()["obstacle_0"][0], info["obstacle"]["position"])
+    for got, want in zip(env.object_pose("obstacle_0"), env.object_poses()["obstacle_0"]):
+        np.testing.assert_array_equal(got, want)  # the one object's pose, as the dict gives it
+    with pytest.raises(KeyError, match="obstacle_0"):
+        env.object_pose("bowl")
 
 
 def test_push_distance_known_answers():

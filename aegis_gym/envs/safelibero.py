@@ -688,7 +688,9 @@ class SafeLiberoScene:
         return np.array(self._data.xpos[self._root_body[name]], dtype=np.float64)
 
     def object_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        """``object_poses()[name]`` without reading every object's pose (the carried object's, each step)."""
+        """``object_poses()[name]``, reading that one body."""
+        if name not in self._root_body:
+            raise KeyError(f"unknown object {name!r}; objects: {list(self._root_body)}")
         data, body = self._data, self._root_body[name]
         return data.xpos[body].copy(), data.xquat[body][[1, 2, 3, 0]]
 

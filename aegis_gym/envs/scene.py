@@ -58,6 +58,9 @@ class SceneInterface(Protocol):
     def object_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """Privileged poses of every movable object: ``name -> (position (3,), quat xyzw (4,))``."""
 
+    def object_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """``object_poses()[name]``, read for that one object (the carried object's frame, every step)."""
+
     def camera_frame(self, camera: str, *, rgb: bool = False, segmentation: bool = False) -> CameraFrame:
         """Render ``camera`` now and return depth (metres), intrinsics and extrinsics."""
 

@@ -443,6 +443,12 @@ class ToyEllipsoidEnv(SceneEnv):
             for i, name in enumerate(self._names)
         }
 
+    def object_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        if name not in self._names:
+            raise KeyError(f"unknown object {name!r}; objects: {list(self._names)}")
+        i = self._names.index(name)
+        return self._centers[i].copy(), self._quats[i].copy()
+
     def camera_frame(self, camera: str, *, rgb: bool = False, segmentation: bool = False) -> CameraFrame:
         if camera not in CAMERAS:
             raise ValueError(f"unknown camera {camera!r}; valid cameras: {list(CAMERAS)}")

@@ -828,13 +828,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._carried_shape = Ellipsoid(rotation.T @ (world.center - capture.frame_position), rotation.T @ world.rotation,
                                             world.semi_axes)
             self._carried_source = capture
-        object_pose = getattr(scene, "object_pose", None)  # SafeLIBERO reads the one body; every scene has the dict
-        if capture.frame == "ee":
-            position, quat = scene.ee_pose()
-        elif object_pose is not None:
-            position, quat = object_pose(capture.frame)
-        else:
-            position, quat = scene.object_poses()[capture.frame]
+        position, quat = scene.ee_pose() if capture.frame == "ee" else scene.object_pose(capture.frame)
         return _posed(self._carried_shape, position, quat)
 
     def _protected(self, scene: Any, ee: Pose | None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
