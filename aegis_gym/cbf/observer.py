@@ -43,7 +43,7 @@ from aegis_gym.geometry.products import matmul3
 from aegis_gym.geometry.rotations import (
     matrix_entries_to_quat,
     quat_entries_to_axis_angle,
-    quat_entries_to_matrix,
+    quat_into_matrix,
     quat_to_matrix,
 )
 
@@ -109,15 +109,10 @@ def _unexplained_twist(position, quat, previous_position, previous_rotation, act
                        tracking_ratio):
     """The rotation matrix of ``quat`` and, when the previous pose and action are ``known``, ŵ (zeros otherwise), in
     one compiled call: the operations of ``quat_to_matrix``, ``matrix_to_quat`` and ``quat_to_axis_angle`` on the
-    mean twist of the step; False instead of the rotation's validity for a zero quaternion."""
+    mean twist of the step; False instead of the rotation's validity for a quaternion quat_to_matrix refuses."""
     rotation, unexplained = np.empty((3, 3)), np.zeros(6)
-    x, y, z, w = quat[0], quat[1], quat[2], quat[3]
-    norm_sq = x * x + y * y + z * z + w * w
-    if norm_sq < 1e-12:
+    if not quat_into_matrix(quat, rotation):
         return rotation, unexplained, False
-    entries = quat_entries_to_matrix(x, y, z, w, norm_sq)
-    for k in range(9):
-        rotation[k // 3, k % 3] = entries[k]
     if known:
         relative = np.empty((3, 3))
         matmul3(rotation, previous_rotation.T, relative)

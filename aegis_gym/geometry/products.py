@@ -20,14 +20,12 @@ Example:
 
 from __future__ import annotations
 
-import math
-
 import numba
 import numpy as np
 from numba.core import types
 from numba.extending import intrinsic
 
-from aegis_gym.geometry.rotations import quat_entries_to_matrix
+from aegis_gym.geometry.rotations import quat_into_matrix
 
 __all__ = ["fma", "matmul3", "matvec3", "pose_in_frames", "pose_in_quat_frame"]
 
@@ -67,14 +65,9 @@ def pose_in_quat_frame(position, quat, center, rotation):
         ``quat_to_matrix`` refuses (a non-finite entry, a squared norm below 1e-12).
     """
     world_center, world_rotation = np.full(3, np.nan), np.full((3, 3), np.nan)
-    x, y, z, w = quat[0], quat[1], quat[2], quat[3]
-    norm_sq = x * x + y * y + z * z + w * w
-    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z) and math.isfinite(w)) or norm_sq < 1e-12:
-        return world_center, world_rotation, False
-    entries = quat_entries_to_matrix(x, y, z, w, norm_sq)
     frame = np.empty((3, 3))
-    for k in range(9):
-        frame[k // 3, k % 3] = entries[k]
+    if not quat_into_matrix(quat, frame):
+        return world_center, world_rotation, False
     matvec3(frame, center, world_center)
     for i in range(3):
         world_center[i] += position[i]

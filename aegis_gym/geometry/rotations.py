@@ -101,6 +101,21 @@ quat_entries_to_matrix = numba.njit(cache=True, inline="always")(quat_to_matrix_
 """:func:`quat_to_matrix_entries` in compiled code (the same operations)."""
 
 
+@numba.njit(cache=True, inline="always")
+def quat_into_matrix(quat, out):
+    """Compiled code: :func:`quat_to_matrix` of the (4,) ``quat`` (x, y, z, w) into the 3 × 3 ``out``, the same
+    operations; False (``out`` untouched) for a quaternion it refuses: a non-finite entry, a squared norm below
+    1e-12."""
+    x, y, z, w = quat[0], quat[1], quat[2], quat[3]
+    norm_sq = x * x + y * y + z * z + w * w
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z) and math.isfinite(w)) or norm_sq < 1e-12:
+        return False
+    entries = quat_entries_to_matrix(x, y, z, w, norm_sq)
+    for k in range(9):
+        out[k // 3, k % 3] = entries[k]
+    return True
+
+
 def matrix_to_quat(rotation: np.ndarray) -> np.ndarray:
     """Unit quaternion ``(x, y, z, w)`` with ``w >= 0`` of a rotation matrix (Shepperd's method).
 
