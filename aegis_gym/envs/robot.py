@@ -232,14 +232,14 @@ class ArmKinematics:
         self._chain = np.array([[dof in chain for dof in self.dofs.tolist()] for chain in chains], dtype=np.bool_)
         self._roots = np.array([int(model.body_rootid[body]) for body in (site_body, *self._body_ids)], dtype=np.int64)
         self._mass_address = _mass_addresses(model, self.dofs)
-        # views into ``data``'s buffers (fixed for its lifetime), so that each compute reads them without a lookup
-        self._state = (data.cdof, data.subtree_com, data.site_xpos[self.site], data.xpos, data.xmat, data.qM,
+        # views into ``data``'s buffers (fixed for its lifetime), so that each call reads them without a lookup
+        self._xpos, self._xmat = data.xpos, data.xmat
+        self._state = (data.cdof, data.subtree_com, data.site_xpos[self.site], self._xpos, self._xmat, data.qM,
                        data.qpos, data.qvel)
 
     def poses(self) -> tuple[np.ndarray, np.ndarray]:
         """(n, 3) positions and (n, 3, 3) rotations of the links (cheap: no Jacobian)."""
-        data = self.data
-        return data.xpos[self.bodies], data.xmat[self.bodies].reshape(-1, 3, 3)
+        return self._xpos[self.bodies], self._xmat[self.bodies].reshape(-1, 3, 3)
 
     def compute(self) -> LinkKinematics:
         """The links' poses, twist maps and drift at the current ``data``."""
