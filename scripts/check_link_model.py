@@ -4,19 +4,27 @@ For every protected ellipsoid (the gripper, the forearm/wrist links robot0_link4
 scenario's active obstacle, along random OSC_POSE steps: h and its gradient g = [η, ζ + ℓ×η]
 (docs/design.md) at step t with the virtual vector z held at its maximising direction, the
 predicted rate ḣ = g·(T ξ + d) with the link's twist map T = J_L J⁺, its posture drift d and the
-end-effector twist ξ, and the measured rate (h(t+1) − h(t)) / dt with the same z. Three comparisons:
+end-effector twist ξ, and the measured rate (h(t+1) − h(t)) / dt with the same z. Four comparisons:
 
 - ``substep``: ξ = the EE twist measured at t, against the change of h over one physics substep
   (2 ms, the simulator state restored afterwards) — the row structure itself (gradients, levers,
   T, drift), free of the discretisation of a control step;
-- ``twist``: ξ = the EE twist measured at t and t+1 (trapezoid), against the change over the
-  control step (50 ms) — what the filter sees step to step;
+- ``step``: ξ = the EE's mean twist over the control step (its displacement and rotation from t to
+  t+1, over 50 ms), against the change of h over that step — the row model (the link's motion
+  through T, h's gradient) held over a whole control step;
+- ``twist``: ξ = the mean of the EE twists measured at t and t+1, against the change over the
+  control step. Not a test of the row model: the EE's velocity is not linear within a step (the
+  OSC settles onto each new command within a few substeps), so the two end points misjudge the
+  step's mean twist; the gripper's row, whose T is the identity, shows how much (≈ 13 % here,
+  against ≈ 1 % with ``step``);
 - ``commanded``: ξ = the action in the model's units (1 unit = 1 m/s, 1 rad/s) — how
   conservative the model is (the measured OSC_POSE response is ≈ 0.24 m/s per unit).
 
 Prints one JSON object: per row type the median and p90 relative error of each prediction (rows
 whose measured |ḣ| is below ``--min-rate`` are skipped: relative error is meaningless there) and
-the median ratio commanded / measured.
+the median ratio commanded / measured. ``met`` is the target (issue 10: median relative error
+≤ 20 %) on the two comparisons of the row model, ``substep`` and ``step``; ``worst_median_rel_error``
+is their largest median, ``twist_worst_median_rel_error`` the end-point comparison's.
 
 Usage: python scripts/check_link_model.py [--suite spatial --task 0 --level II --steps 120 --seed 0]
 """
@@ -59,6 +67,7 @@ def measure(suite: str = "spatial", task: int = 0, level: str = "II", steps: int
     from aegis_gym.cbf import barrier
     from aegis_gym.geometry import Ellipsoid, fit_mvee
     from aegis_gym.geometry.gripper import EE_OFFSET, EE_SEMI_AXES
+    from aegis_gym.geometry.rotations import matrix_to_quat, quat_to_axis_angle, quat_to_matrix
     from aegis_gym.wrappers.perception import ObstacleGroundingWrapper
 
     env = ObstacleGroundingWrapper(gym.make(aegis_gym.SAFELIBERO_ID, suite=suite, task=task, level=level, cameras=()),
@@ -83,9 +92,10 @@ def measure(suite: str = "spatial", task: int = 0, level: str = "II", steps: int
 
     model, data = scene.sim.model._model, scene.sim.data._data
     saved = np.empty(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_INTEGRATION))
-    samples: dict[str, dict[str, list]] = {name: {"measured": [], "twist": [], "commanded": [], "substep_measured": [],
-                                                  "substep": []} for name in ("gripper", *LINKS)}
+    samples: dict[str, dict[str, list]] = {name: {"measured": [], "step": [], "twist": [], "commanded": [],
+                                                  "substep_measured": [], "substep": []} for name in ("gripper", *LINKS)}
     bodies, twist = state()
+    pose = scene.ee_pose()
     for _ in range(steps):
         action = np.zeros(7)
         action[:3] = rng.uniform(-1.0, 1.0, 3)
@@ -109,20 +119,22 @@ def measure(suite: str = "spatial", task: int = 0, level: str = "II", steps: int
         env.step(action)
         mujoco.mj_forward(scene.sim.model._model, scene.sim.data._data)
         bodies_next, twist_next = state()
+        pose_next = scene.ee_pose()
+        turn = quat_to_matrix(pose_next[1]) @ quat_to_matrix(pose[1]).T
+        mean_twist = np.concatenate([pose_next[0] - pose[0], quat_to_axis_angle(matrix_to_quat(turn))]) / CONTROL_DT
         for name, (h, z, row, drift_rate) in before.items():
             ellipsoid_next = bodies_next[name][0]
-            measured = (barrier(ellipsoid_next, obstacle, z).h - h) / CONTROL_DT
-            predicted = row @ (0.5 * (twist + twist_next)) + drift_rate
-            commanded = row @ action[:6] + drift_rate
-            samples[name]["measured"].append(measured)
-            samples[name]["twist"].append(predicted)
-            samples[name]["commanded"].append(commanded)
-        bodies, twist = bodies_next, twist_next
+            samples[name]["measured"].append((barrier(ellipsoid_next, obstacle, z).h - h) / CONTROL_DT)
+            samples[name]["step"].append(row @ mean_twist + drift_rate)
+            samples[name]["twist"].append(row @ (0.5 * (twist + twist_next)) + drift_rate)
+            samples[name]["commanded"].append(row @ action[:6] + drift_rate)
+        bodies, twist, pose = bodies_next, twist_next, pose_next
     env.close()
     result = {"scenario": {"suite": suite, "task": task, "level": level}, "steps": steps, "min_rate": min_rate, "rows": {}}
     for name, series in samples.items():
         entry = {}
-        for key, reference in (("substep", "substep_measured"), ("twist", "measured"), ("commanded", "measured")):
+        for key, reference in (("substep", "substep_measured"), ("step", "measured"), ("twist", "measured"),
+                               ("commanded", "measured")):
             measured = np.array(series[reference])
             keep = np.abs(measured) >= min_rate
             predicted = np.array(series[key])[keep]
@@ -135,9 +147,12 @@ def measure(suite: str = "spatial", task: int = 0, level: str = "II", steps: int
         ratio = np.array(series["commanded"])[keep] / measured[keep]
         entry["commanded_over_measured_median"] = round(float(np.median(ratio)), 3) if keep.any() else None
         result["rows"][name] = entry
-    worst = max(max(entry["substep_median_rel_error"] or 0.0, entry["twist_median_rel_error"] or 0.0)
-                for entry in result["rows"].values())
+    def worst_of(*keys: str) -> float:
+        return max(entry[f"{key}_median_rel_error"] or 0.0 for entry in result["rows"].values() for key in keys)
+
+    worst = worst_of("substep", "step")
     result["worst_median_rel_error"] = worst
+    result["twist_worst_median_rel_error"] = worst_of("twist")
     result["target_median_rel_error"] = 0.2
     result["met"] = worst <= 0.2
     return result

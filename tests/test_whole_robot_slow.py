@@ -50,7 +50,7 @@ def test_the_link_row_model_predicts_the_measured_rate_of_h():
     for name, row in result["rows"].items():
         assert row["substep_samples"] >= 20, name
         assert row["substep_median_rel_error"] <= 0.1, (name, row)  # the row structure itself
-        assert row["twist_median_rel_error"] <= 0.2, (name, row)  # step to step, as the filter sees it
+        assert row["step_median_rel_error"] <= 0.1, (name, row)  # the row model held over a control step
         assert row["commanded_over_measured_median"] > 1.0, (name, row)  # the command model is conservative
     assert result["met"] is True
 
