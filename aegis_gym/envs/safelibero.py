@@ -56,6 +56,7 @@ WAIT_ACTION = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
 FIXTURE_SEED = 0
 PLACEMENT_RETRIES = 100
 _MJ_OBJ_GEOM = 5  # mujoco.mjtObj.mjOBJ_GEOM
+_XYZW = np.array([1, 2, 3, 0])  # MuJoCo's (w, x, y, z) quaternion entries in the scene interface's (x, y, z, w) order
 SUPPORT_NORMAL_Z = np.cos(np.deg2rad(45.0))  # a resting contact's normal is within 45° of vertical
 _INTEGRATION_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 _STEPPING_CODE_DIGEST = reset_cache.code_digest(Path(__file__), Path(stepping.__file__))
@@ -550,7 +551,7 @@ class _ObservationSampler:
         qpos = self._qpos
         self._state = {
             "robot0_eef_pos": np.array(self._eef_pos),
-            "robot0_eef_quat": self._eef_quat[[1, 2, 3, 0]],
+            "robot0_eef_quat": self._eef_quat[_XYZW],
             "robot0_gripper_qpos": qpos[self._gripper_qpos],
             "robot0_joint_pos": qpos[self._joint_pos],
         }
@@ -610,6 +611,9 @@ class SafeLiberoScene:
             self._geom_obstacle[geoms] = index
         self._eef_site = robot.eef_site_id
         self._eef_body = model.body_name2id(robot.robot_model.eef_name)
+        # views into MuJoCo's MjData, kept (each attribute read builds a new array): the per-step pose reads
+        self._xpos, self._xquat = self._data.xpos, self._data.xquat
+        self._ee_position, self._ee_quat = self._data.site_xpos[self._eef_site], self._xquat[self._eef_body]
         self._active: str | None = None
 
         pedestal_categories = set(env.benchmark["pedestals"])
@@ -691,14 +695,12 @@ class SafeLiberoScene:
         """``object_poses()[name]``, reading that one body."""
         if name not in self._root_body:
             raise KeyError(f"unknown object {name!r}; objects: {list(self._root_body)}")
-        data, body = self._data, self._root_body[name]
-        return data.xpos[body].copy(), data.xquat[body][[1, 2, 3, 0]]
+        body = self._root_body[name]
+        return self._xpos[body].copy(), self._xquat[body, _XYZW]
 
     # ------------------------------------------------------------------ SceneInterface
     def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        data = self._data  # MuJoCo's own MjData: robosuite's wrapper forwards each attribute through Python
-        w, x, y, z = data.xquat[self._eef_body]
-        return np.array(data.site_xpos[self._eef_site], dtype=np.float64), np.array([x, y, z, w], dtype=np.float64)
+        return self._ee_position.copy(), self._ee_quat[_XYZW]
 
     def obstacle_names(self) -> list[str]:
         return list(self._obstacle_list)
@@ -714,7 +716,7 @@ class SafeLiberoScene:
 
     def object_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         data = self._data
-        positions, quats = data.xpos[self._root_bodies], data.xquat[self._root_bodies][:, [1, 2, 3, 0]]  # fresh copies
+        positions, quats = data.xpos[self._root_bodies], data.xquat[self._root_bodies][:, _XYZW]  # fresh copies
         return dict(zip(self._root_body, zip(positions, quats)))
 
     def depth_to_metres(self, depth_buffer: np.ndarray) -> np.ndarray:

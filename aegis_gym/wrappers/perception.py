@@ -477,13 +477,12 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if event == "released":
             self._release()
             return
-        scene = self.scene
         if event == "grasped":
             if self.ground_method == "segmentation":
                 self._capture_held_body()
                 return
-            self._lift_from = float(scene.ee_pose()[0][2])
-        if self._lift_from is not None and scene.ee_pose()[0][2] >= self._lift_from + GRASP_LIFT_M:
+            self._lift_from = float(self.scene.ee_pose()[0][2])
+        if self._lift_from is not None and self.scene.ee_pose()[0][2] >= self._lift_from + GRASP_LIFT_M:
             self._capture_grasp_region()
 
     def _capture_held_body(self) -> None:
@@ -761,6 +760,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._carried_source: CarriedCapture | None = None
         self._carried_shape: Ellipsoid | None = None  # in the frame it rides in
         self._fit_ms = 0.0
+        self._scene: Any = None  # env.unwrapped.scene, looked up at each reset
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
@@ -774,6 +774,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._gripper_mesh = fit_mvee(local)
         self._fitted_at = None
         self._carried_source = self._carried_shape = None
+        self._scene = self.env.unwrapped.scene  # one lookup per episode (close() and a rebuild give a new one)
         self._write(info)
         return obs, info
 
@@ -856,7 +857,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if grounding["updated_at_step"] != self._fitted_at:
             self._refit_obstacles()
             self._fitted_at = grounding["updated_at_step"]
-        scene = self.env.unwrapped.scene
+        scene = self._scene
         ee = None if self._gripper_parts is not None else self._gripper_pose(scene)
         active, protected = self._protected(scene, ee)
         if ee is None:  # the gripper fields repeat its first part
