@@ -145,6 +145,12 @@ def test_recorded_h_is_the_value_before_the_step_and_reset_h_starts_it():
     assert info["cbf"]["intervention_count"] > 0
 
 
+def test_a_step_before_reset_is_refused_with_what_to_do():
+    env = CBFActionWrapper(TrueEllipsoids(EchoToy(level="II")), observer={})
+    with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
+        env.step(np.zeros(7))
+
+
 def test_enforce_false_measures_but_applies_the_nominal_action():
     env = CBFActionWrapper(TrueEllipsoids(EchoToy(level="II")), enforce=False)
     toy = env.unwrapped

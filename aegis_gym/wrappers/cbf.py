@@ -189,6 +189,8 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if received.shape != (7,):
             raise ValueError(f"action must have shape (7,), got {received.shape}")
         nominal = clip_pose_action(received).action
+        if self._scene is None:
+            raise RuntimeError("call reset() before step()")
         active = bool(self._obstacles)
         escaping = self.escape is not None and self.escape.active
         reference = self.escape.reference(nominal) if escaping else nominal
