@@ -158,13 +158,11 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._slot_links = np.zeros(0, dtype=np.int64)  # per slot, its link's index in ``_links``; -1 on the EE
         self._links: tuple[str, ...] = ()
         self._intervention_count = 0
-        self._scene: Any = None  # env.unwrapped.scene, looked up at each reset
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         ellipsoids = self._read(info)
-        self._scene = self.env.unwrapped.scene  # one lookup per episode (close() and a rebuild give a new one)
-        position, quat = self._scene.ee_pose()
+        position, quat = self.env.unwrapped.scene.ee_pose()
         offset = quat_to_matrix(quat).T @ (np.asarray(ellipsoids["ee_center"]) - position)
         self.filter = EllipsoidCBF(**self._filter_kwargs, ee_semi_axes=ellipsoids["ee_semi_axes"], ee_offset=offset)
         self._intervention_count = 0
@@ -189,12 +187,10 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if received.shape != (7,):
             raise ValueError(f"action must have shape (7,), got {received.shape}")
         nominal = clip_pose_action(received).action
-        if self._scene is None:
-            raise RuntimeError("call reset() before step()")
         active = bool(self._obstacles)
         escaping = self.escape is not None and self.escape.active
         reference = self.escape.reference(nominal) if escaping else nominal
-        pose = self._scene.ee_pose() if active or self.observer is not None else None
+        pose = self.env.unwrapped.scene.ee_pose() if active or self.observer is not None else None
         disturbance = None if self.observer is None else self.observer.estimate(*pose)
         if active:
             bodies, pairs = self._protected_bodies(pose[0], disturbance=disturbance)
@@ -264,7 +260,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         links = tuple(link for link, kinematics_row in zip(self._links, on_link.tolist()) if kinematics_row >= 0)
         link_arrays = _NO_LINKS
         if links:
-            kinematics = self._scene.link_kinematics(links)
+            kinematics = self.env.unwrapped.scene.link_kinematics(links)
             link_arrays = tuple(np.asarray(array, dtype=np.float64)
                                 for array in (kinematics.positions, kinematics.twist_maps, kinematics.drift))
         arrays = _rows_bodies(rows, body_links, slots["protected_center"], slots["protected_rotation"],

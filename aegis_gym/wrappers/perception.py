@@ -760,7 +760,6 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._carried_source: CarriedCapture | None = None
         self._carried_shape: Ellipsoid | None = None  # in the frame it rides in
         self._fit_ms = 0.0
-        self._scene: Any = None  # env.unwrapped.scene, looked up at each reset
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
@@ -774,7 +773,6 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._gripper_mesh = fit_mvee(local)
         self._fitted_at = None
         self._carried_source = self._carried_shape = None
-        self._scene = self.env.unwrapped.scene  # one lookup per episode (close() and a rebuild give a new one)
         self._write(info)
         return obs, info
 
@@ -857,7 +855,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if grounding["updated_at_step"] != self._fitted_at:
             self._refit_obstacles()
             self._fitted_at = grounding["updated_at_step"]
-        scene = self._scene
+        scene = self.env.unwrapped.scene
         ee = None if self._gripper_parts is not None else self._gripper_pose(scene)
         active, protected = self._protected(scene, ee)
         if ee is None:  # the gripper fields repeat its first part
