@@ -119,11 +119,19 @@ def timed_run(env: gym.Env, actions: np.ndarray, seed: int, timer: BaseStepTimer
     return run
 
 
-def _split(runs: list[dict[str, np.ndarray]]) -> dict[str, float]:
-    """Median per-step times (ms) of the layers with and without the monitor, and of the monitor, over ``runs``."""
+def _split(runs: list[dict[str, np.ndarray]], reference_ms: float) -> dict[str, float]:
+    """Median per-step times (ms) of the layers with and without the monitor, and of the monitor, over ``runs``, and
+    the layers' ratios to ``reference_ms`` (the bare step)."""
     step, inner, base = (np.concatenate([run[key] for run in runs]) for key in ("step_s", "inner_s", "base_s"))
-    return {"layers_ms": float(np.median(step - base)) * 1e3, "safety_layers_ms": float(np.median(inner - base)) * 1e3,
-            "monitor_ms": float(np.median(step - inner)) * 1e3}
+    layers_ms, safety_ms = float(np.median(step - base)) * 1e3, float(np.median(inner - base)) * 1e3
+    return {"layers_ms": layers_ms, "safety_layers_ms": safety_ms, "monitor_ms": float(np.median(step - inner)) * 1e3,
+            "overhead_ratio": layers_ms / reference_ms, "safety_overhead_ratio": safety_ms / reference_ms}
+
+
+def _against_base(runs: list[dict[str, np.ndarray]]) -> dict[str, float]:
+    """The median base-env step (ms) over ``runs`` and :func:`_split` against it."""
+    base_ms = float(np.median(np.concatenate([run["base_s"] for run in runs]))) * 1e3
+    return {"base_step_ms": base_ms, **_split(runs, base_ms)}
 
 
 def compare(env_id: str, env_kwargs: dict[str, Any], actions: np.ndarray, seed: int, repeats: int,
@@ -141,13 +149,10 @@ def compare(env_id: str, env_kwargs: dict[str, Any], actions: np.ndarray, seed: 
     stack_s = np.concatenate([run["step_s"] for run in stack_runs])
     infos = stack_runs[-1]["infos"]
     bare_ms, stack_ms = (float(np.median(t)) * 1e3 for t in (bare_s, stack_s))
-    split = _split(stack_runs)
     return {
         "bare_step_ms": bare_ms,
         "stack_step_ms": stack_ms,
-        **split,
-        "overhead_ratio": split["layers_ms"] / bare_ms,
-        "safety_overhead_ratio": split["safety_layers_ms"] / bare_ms,
+        **_split(stack_runs, bare_ms),
         "direct_ratio": stack_ms / bare_ms - 1.0,
         "bare_step_ms_mean": float(np.mean(bare_s)) * 1e3,
         "stack_step_ms_mean": float(np.mean(stack_s)) * 1e3,
@@ -195,18 +200,9 @@ def expert_layers(layers: dict[str, Any], steps: int, rounds: int) -> dict:
     for env, _, _ in envs:
         env.close()
     every = [run for runs in round_runs for run in runs]
-    base_ms = float(np.median(np.concatenate([run["base_s"] for run in every]))) * 1e3
-    split = _split(every)
-    per_round = []
-    for runs in round_runs:
-        round_split = _split(runs)
-        round_base = float(np.median(np.concatenate([run["base_s"] for run in runs]))) * 1e3
-        per_round.append({"base_step_ms": round_base, **round_split,
-                          "overhead_ratio": round_split["layers_ms"] / round_base,
-                          "safety_overhead_ratio": round_split["safety_layers_ms"] / round_base})
+    per_round = [_against_base(runs) for runs in round_runs]
     return {"scenarios": ["/".join(map(str, s)) for s in EXPERT_SCENARIOS], "rounds": rounds,
-            "steps": sum(len(run["step_s"]) for run in round_runs[0]), "base_step_ms": base_ms, **split,
-            "overhead_ratio": split["layers_ms"] / base_ms, "safety_overhead_ratio": split["safety_layers_ms"] / base_ms,
+            "steps": sum(len(run["step_s"]) for run in round_runs[0]), **_against_base(every),
             "best_round": min(per_round, key=lambda r: r["overhead_ratio"]), "per_round": per_round,
             "layers_ms_mean": float(np.mean(np.concatenate([run["step_s"] - run["base_s"] for run in every]))) * 1e3}
 
