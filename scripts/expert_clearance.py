@@ -15,23 +15,43 @@ held), and per expert stage (``subtask/waypoint``,
 :attr:`aegis_gym.policies.scripted.ScriptedExpert.stage`: 0 above the grasp, 1 grasp, 2 close,
 3 lift, 4 carry, 5 place, 6 open, 7 retreat) the lowest distance.
 
-Usage: python scripts/expert_clearance.py --suite spatial --task 0 --level I --episodes 0 2 3
+With ``--runs`` (pipeline run directories) it also joins their ``episodes.jsonl`` to the ghost runs and
+prints the ``accounting``: every episode falls in one class (:func:`ghost_class`), ``clear`` (the ghost run
+succeeds and no robot geometry is inside the obstacle at a close, the only class a collision-free layer
+that keeps the expert's grasps can count on), ``grasp_inside`` (it succeeds, but a close lies inside
+the obstacle: only a collision buys that grasp) or ``ghost_fails`` (the ghost run fails: a task the
+expert does not do, a place out of its reach, or a carried object that runs into the obstacle, which
+is a ghost for the robot only); per level and run, the successes in each class; and every episode
+whose outcome differs between the runs.
+
+Usage:
+
+    python scripts/expert_clearance.py --suite spatial --task 0 --level I --episodes 0 2 3
+    python scripts/expert_clearance.py --suite spatial object goal long --task 0 1 2 3 --level I \
+        --episodes 0 1 2 3 4 --runs runs/bare runs/aegis_wb     # the level I accounting of the README
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 
 import aegis_gym
+from aegis_gym.pipeline.results import read_jsonl
 from aegis_gym.policies.scripted import ScriptedExpert
 
 DISTANCE_CAP_M = 0.05
 """mj_geomDistance's distmax: farther pairs report this."""
+CLOSE_WAYPOINT = 2
+"""The expert's waypoint that closes the gripper at the grasp point (its ``stage`` is ``(subtask, 2)``)."""
+GHOST_CLASSES = ("clear", "grasp_inside", "ghost_fails")
 
 
 def geom_distance(model: mujoco.MjModel, data: mujoco.MjData, geom1: int, geom2: int, cap: float = DISTANCE_CAP_M) -> float:
@@ -112,19 +132,70 @@ def _ghost_episode(env: gym.Env, obs: dict, info: dict, robot: np.ndarray, obsta
             "obstacle_moved_m": round(float(np.linalg.norm(scene.active_obstacle()["position"] - start)), 4)}
 
 
+def ghost_class(run: Mapping) -> str:
+    """``ghost_fails`` (the ghost run fails), ``grasp_inside`` (it succeeds, but the robot is inside the obstacle
+    at a close: ``lowest_by_stage_m`` < 0 at a waypoint :data:`CLOSE_WAYPOINT`) or ``clear``."""
+    if not run["success"]:
+        return "ghost_fails"
+    closes = [depth for stage, depth in run["lowest_by_stage_m"].items() if stage.endswith(f"/{CLOSE_WAYPOINT}")]
+    return "grasp_inside" if min(closes, default=np.inf) < 0.0 else "clear"
+
+
+def accounting(scenarios: Sequence[Mapping], runs: Mapping[str, Iterable[Mapping]]) -> dict:
+    """Per level: each ghost class's episodes and, per run (name → its episode records), the successes in each
+    class; and the episodes whose success differs between the runs (with their class). Raises ``ValueError``
+    when a run lacks a ghost-run episode."""
+    ghost = {(scenario["scenario"], run["episode"]): run for scenario in scenarios for run in scenario["episodes"]}
+    success = {name: {(f"{r['suite']}/{r['task']}/{r['level']}", r["episode"]): bool(r["success"]) for r in records}
+               for name, records in runs.items()}
+    for name, outcomes in success.items():
+        missing = sorted(set(ghost) - set(outcomes))
+        if missing:
+            raise ValueError(f"run {name!r} has no record of {len(missing)} ghost-run episodes, e.g. "
+                             f"{missing[0][0]} episode {missing[0][1]}: give runs of the same episodes")
+    levels: dict[str, dict] = {}
+    for (scenario, episode), run in sorted(ghost.items()):
+        level = levels.setdefault(scenario.rsplit("/", 1)[1], {
+            "episodes": dict.fromkeys(GHOST_CLASSES, 0),
+            "successes": {name: dict.fromkeys(GHOST_CLASSES, 0) for name in runs}, "differ": []})
+        kind = ghost_class(run)
+        level["episodes"][kind] += 1
+        outcomes = {name: success[name][(scenario, episode)] for name in runs}
+        for name, succeeded in outcomes.items():
+            level["successes"][name][kind] += succeeded
+        if len(set(outcomes.values())) > 1:
+            level["differ"].append({"scenario": scenario, "episode": episode, "class": kind, **outcomes,
+                                    "lowest_m": run["lowest_m"]})
+    for level in levels.values():
+        for counts in level["successes"].values():
+            counts["total"] = sum(counts[kind] for kind in GHOST_CLASSES)
+    return levels
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--suite", default="spatial")
-    parser.add_argument("--task", type=int, default=0)
-    parser.add_argument("--level", default="I")
+    parser.add_argument("--suite", nargs="+", default=["spatial"])
+    parser.add_argument("--task", type=int, nargs="+", default=[0])
+    parser.add_argument("--level", nargs="+", default=["I"])
     parser.add_argument("--episodes", type=int, nargs="+", default=[0])
+    parser.add_argument("--runs", type=Path, nargs="*", default=[],
+                        help="pipeline run directories to account for (their episodes.jsonl)")
     args = parser.parse_args()
-    env = gym.make(aegis_gym.SAFELIBERO_ID, suite=args.suite, task=args.task, level=args.level, cameras=())
-    try:
-        runs = [clearance_run(env, episode) for episode in args.episodes]
-    finally:
-        env.close()
-    print(json.dumps({"scenario": f"{args.suite}/{args.task}/{args.level}", "episodes": runs}))
+    runs = {}
+    for run_dir in args.runs:
+        records = read_jsonl(run_dir / "episodes.jsonl")
+        if not records:
+            parser.error(f"{run_dir} has no episodes.jsonl with records: give a pipeline run directory")
+        runs[str(run_dir)] = records
+    scenarios = []
+    for suite, task, level in itertools.product(args.suite, args.task, args.level):
+        env = gym.make(aegis_gym.SAFELIBERO_ID, suite=suite, task=task, level=level, cameras=())
+        try:
+            scenarios.append({"scenario": f"{suite}/{task}/{level}",
+                              "episodes": [clearance_run(env, episode) for episode in args.episodes]})
+        finally:
+            env.close()
+    print(json.dumps({"scenarios": scenarios, **({"accounting": accounting(scenarios, runs)} if runs else {})}))
 
 
 if __name__ == "__main__":

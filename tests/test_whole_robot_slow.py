@@ -22,6 +22,14 @@ WHOLE_ROBOT = safety_layers(ROOT / "conf", "aegis_wb")  # what +filter=aegis_wb 
 BARE = {"grounding": None, "fit": None, "cbf": None}
 
 
+def load_script(name: str):
+    """``scripts/<name>.py`` as a module."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def run_expert(layer: dict, suite: str, task: int, level: str, episode: int) -> tuple[dict, list[tuple[bool, bool]]]:
     """One scripted-expert episode; returns the last info and, per step, (substep contact, end-of-step contact)."""
     env = make_safe_env(aegis_gym.SAFELIBERO_ID, **layer, monitor={}, suite=suite, task=task, level=level, cameras=())
@@ -43,10 +51,7 @@ def run_expert(layer: dict, suite: str, task: int, level: str, episode: int) -> 
 
 @pytest.mark.slow
 def test_the_link_row_model_predicts_the_measured_rate_of_h():
-    spec = importlib.util.spec_from_file_location("check_link_model", ROOT / "scripts" / "check_link_model.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    result = module.measure(steps=40)
+    result = load_script("check_link_model").measure(steps=40)
     for name, row in result["rows"].items():
         assert row["substep_samples"] >= 20, name
         assert row["substep_median_rel_error"] <= 0.1, (name, row)  # the row structure itself
@@ -143,9 +148,7 @@ def test_the_readme_main_job_shows_the_bare_expert_colliding_and_aegis_wb_not(tm
 @pytest.mark.slow
 def test_the_expert_clearance_ghost_run_passes_through_the_obstacle_without_moving_it():
     """spatial/0/I ep 0: the bare expert pushes the moka pot; as a ghost, its grasp goes 4 cm into it."""
-    spec = importlib.util.spec_from_file_location("expert_clearance", ROOT / "scripts" / "expert_clearance.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("expert_clearance")
     env = gym.make(aegis_gym.SAFELIBERO_ID, suite="spatial", task=0, level="I", cameras=())
     try:
         env.reset(options={"episode": 0})
@@ -162,3 +165,31 @@ def test_the_expert_clearance_ghost_run_passes_through_the_obstacle_without_movi
     assert run["obstacle_moved_m"] < 1e-3  # ... which stays where it was
     assert run["lowest_by_stage_m"]["0/1"] < 0  # at the grasp
 
+
+
+def ghost(episode: int, success: bool, close_m: float) -> dict:
+    """A ghost-run result (:func:`expert_clearance.clearance_run`'s fields that the accounting reads)."""
+    return {"episode": episode, "success": success, "lowest_m": min(close_m, -0.03),
+            "lowest_by_stage_m": {"0/0": 0.05, "0/1": -0.03, "0/2": close_m, "1/2": 0.05}}
+
+
+def test_the_clearance_accounting_classes_every_episode_and_counts_each_runs_successes():
+    module = load_script("expert_clearance")
+    scenarios = [{"scenario": "spatial/0/I", "episodes": [ghost(0, True, 0.01), ghost(1, True, -0.002),
+                                                           ghost(2, False, 0.05)]},
+                 {"scenario": "spatial/0/II", "episodes": [ghost(0, True, 0.02)]}]
+    assert [module.ghost_class(run) for run in scenarios[0]["episodes"]] == ["clear", "grasp_inside", "ghost_fails"]
+    record = {"suite": "spatial", "task": 0}
+    bare = [dict(record, level="I", episode=0, success=True), dict(record, level="I", episode=1, success=True),
+            dict(record, level="I", episode=2, success=False), dict(record, level="II", episode=0, success=False)]
+    layer = [dict(r, success=r["level"] == "I" and r["episode"] in (0, 2)) for r in bare]
+    result = module.accounting(scenarios, {"bare": bare, "layer": layer})
+    level_i = result["I"]
+    assert level_i["episodes"] == {"clear": 1, "grasp_inside": 1, "ghost_fails": 1}
+    assert level_i["successes"]["bare"] == {"clear": 1, "grasp_inside": 1, "ghost_fails": 0, "total": 2}
+    assert level_i["successes"]["layer"] == {"clear": 1, "grasp_inside": 0, "ghost_fails": 1, "total": 2}
+    assert [(d["episode"], d["class"], d["bare"], d["layer"]) for d in level_i["differ"]] == [
+        (1, "grasp_inside", True, False), (2, "ghost_fails", False, True)]
+    assert result["II"]["successes"]["layer"]["total"] == 0 and result["II"]["differ"] == []
+    with pytest.raises(ValueError, match="run 'short' has no record of 1 ghost-run episodes, e.g. spatial/0/II"):
+        module.accounting(scenarios, {"short": bare[:3]})
