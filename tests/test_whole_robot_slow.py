@@ -1,6 +1,6 @@
 """Whole-robot protection on the real simulator (slow): the link-row model against MuJoCo, the forearm
 and the carried object kept off the obstacle by aegis_wb, and the substep monitor catching contacts
-that a once-per-step check misses."""
+that a once-per-step check misses; and (fast, no simulator) the expert-clearance script's accounting."""
 
 from __future__ import annotations
 
@@ -164,7 +164,6 @@ def test_the_expert_clearance_ghost_run_passes_through_the_obstacle_without_movi
     assert run["lowest_m"] < -0.02 and run["steps_inside"] > 10  # through the pot ...
     assert run["obstacle_moved_m"] < 1e-3  # ... which stays where it was
     assert run["lowest_by_stage_m"]["0/1"] < 0  # at the grasp
-
 
 
 def ghost(episode: int, success: bool, close_m: float) -> dict:
