@@ -415,22 +415,27 @@ def test_gripper_parts_are_pieces_posed_by_their_body_and_cover_it(monkeypatch):
 
 class GraspingToy:
     """Builds toy envs whose gripper closes on "obstacle_0" (fingers stop 8 mm apart) and whose
-    held-object geometry is ``points``: the carried-object path without a simulator."""
+    held-object geometry is ``points``: the carried-object path without a simulator. With
+    ``touch_after`` both fingers touch the object only from that many close steps on (one
+    finger presses a rim first)."""
 
     @staticmethod
-    def make(points: np.ndarray) -> gym.Env:
+    def make(points: np.ndarray, touch_after: int = 0) -> gym.Env:
         from aegis_gym.envs.toy import ToyEllipsoidEnv
 
         class Toy(ToyEllipsoidEnv):
+            closed_steps = 0
+
             def step(self, action):
                 obs, reward, terminated, truncated, info = super().step(action)
                 if action[6] > 0:
+                    self.closed_steps += 1
                     self._gripper = np.array([0.004, -0.004])
                     obs["robot0_gripper_qpos"] = self._gripper.copy()
                 return obs, reward, terminated, truncated, info
 
             def held_object(self):
-                return "obstacle_0" if self._gripper[0] < 0.01 else ""
+                return "obstacle_0" if self._gripper[0] < 0.01 and self.closed_steps >= touch_after else ""
 
             def object_points(self, name):
                 return points
@@ -460,3 +465,21 @@ def test_a_grasp_captures_the_held_objects_geometry_or_reports_too_few_points(co
         assert held.contains(points + 1e-9 * (held.center - points)).all()  # the geometry is enclosed
     _, _, _, _, info = env.step(-close)  # opening releases it
     assert info["grounding"]["carried"]["status"] == "none" and not info["ellipsoids"]["protected_active"][1]
+
+
+def test_a_grasp_is_captured_once_both_fingers_touch_the_object_and_not_before_the_fingers_move():
+    points = np.random.default_rng(1).normal(scale=0.02, size=(40, 3)) + [0.1, 0.0, 0.1]
+    env = EllipsoidFitWrapper(ObstacleGroundingWrapper(GraspingToy.make(points, touch_after=6), carried_object=True),
+                              protect=("gripper", "carried_object"))
+    env.reset(seed=0)
+    close = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+    statuses = []
+    for _ in range(7):
+        _, _, _, _, info = env.step(close)
+        statuses.append((info["grounding"]["carried"]["status"], info["grounding"]["carried"]["since_step"]))
+    # the fingers stop at the first close step, and a grasp needs two more still steps of the close: step 3; until the
+    # 6th close step only one finger touches the object, then the next try finds the held body
+    assert statuses == [("none", -1), ("none", -1), ("no_object", 3), ("no_object", 3), ("no_object", 3),
+                        ("held", 6), ("held", 6)]
+    assert info["ellipsoids"]["protected_active"].tolist() == [True, True]
+

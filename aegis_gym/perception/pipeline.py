@@ -259,10 +259,12 @@ class GraspTracker:
     """Whether the gripper holds something, from its command and finger positions (no contacts).
 
     Holding starts when the gripper has been commanded closed, its fingers have stopped moving
-    (the opening changed by less than ``settle`` for ``settle_steps`` consecutive steps) and they
-    stopped more than ``min_gap`` apart (something is between them; an empty Panda gripper closes
-    to ≈ 1 mm, a bowl rim leaves ≈ 8 mm). It ends when the gripper is commanded open or the
-    opening collapses below ``min_gap`` (the object slipped out).
+    (the opening changed by less than ``settle`` for ``settle_steps`` consecutive steps of the
+    close command: the still steps of an open gripper do not count, nor does the first step of a
+    close, in which the fingers have barely started) and they stopped more than ``min_gap`` apart
+    (something is between them; an empty Panda gripper closes to ≈ 1 mm, a bowl rim leaves ≈ 8 mm).
+    It ends when the gripper is commanded open or the opening collapses below ``min_gap`` (the
+    object slipped out).
 
     Args:
         min_gap: smallest finger opening (m) that means an object is held.
@@ -275,6 +277,9 @@ class GraspTracker:
         'grasped'
         >>> tracker.holding, tracker.update(-1.0, np.array([0.004, -0.004])), tracker.holding
         (True, 'released', False)
+        >>> tracker.reset()  # open and still, then a close whose first steps barely move the fingers
+        >>> [tracker.update(c, np.array([g, -g])) for c, g in ((-1.0, 0.04), (-1.0, 0.04), (1.0, 0.0398))]
+        ['', '', '']
     """
 
     min_gap: float = 0.003
@@ -283,10 +288,11 @@ class GraspTracker:
     holding: bool = field(default=False, init=False)
     _gap: float = field(default=float("nan"), init=False, repr=False)
     _still: int = field(default=0, init=False, repr=False)
+    _closing: bool = field(default=False, init=False, repr=False)
 
     def reset(self) -> None:
         """Start an episode with nothing held."""
-        self.holding, self._gap, self._still = False, float("nan"), 0
+        self.holding, self._gap, self._still, self._closing = False, float("nan"), 0, False
 
     def update(self, command: float, finger_qpos: np.ndarray) -> str:
         """Feed one step's gripper command (> 0 closes) and finger positions; returns the event.
@@ -295,9 +301,11 @@ class GraspTracker:
             ``"grasped"`` on the step holding starts, ``"released"`` on the step it ends, else ``""``.
         """
         gap = sum(map(abs, np.asarray(finger_qpos, dtype=np.float64).ravel().tolist()))  # numpy's sum, in order
-        self._still = self._still + 1 if abs(gap - self._gap) < self.settle else 0
-        self._gap = gap
         closing = command > 0.0
+        # still steps count from the second step of a close: an open gripper's, and the first close step's (the fingers
+        # have barely started), would report a grasp before the fingers reach the object
+        self._still = self._still + 1 if closing and self._closing and abs(gap - self._gap) < self.settle else 0
+        self._gap, self._closing = gap, closing
         if self.holding:
             if not closing or gap < self.min_gap:
                 self.holding = False

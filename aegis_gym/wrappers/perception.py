@@ -150,7 +150,8 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     The carried object (``carried_object=True``): a :class:`~aegis_gym.perception.pipeline.GraspTracker`
     reads the gripper command and ``obs["robot0_gripper_qpos"]``; when a grasp closes on
-    something, segmentation grounding takes the held body from ``scene.held_object()`` and its
+    something, segmentation grounding takes the held body from ``scene.held_object()`` (asked again
+    every step while the fingers hold and no known object is between both of them yet) and its
     own geometry (``scene.object_points``), tracked with the body's pose; other grounders wait until
     the gripper has risen ``GRASP_LIFT_M`` and take the depth points inside ``grasp_region`` (end-
     effector frame) minus the gripper's own geometry (``scene.gripper_points()``), rigidly
@@ -477,10 +478,13 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if event == "released":
             self._release()
             return
-        if event == "grasped":
-            if self.ground_method == "segmentation":
+        if self.ground_method == "segmentation":
+            # the fingers can settle before both touch the object (a rim pressed by one finger first): while they hold
+            # and no known object was found, ask again every step
+            if event == "grasped" or (self._grasp.holding and self._carried_state["status"] == "no_object"):
                 self._capture_held_body()
-                return
+            return
+        if event == "grasped":
             self._lift_from = float(self.scene.ee_pose()[0][2])
         if self._lift_from is not None and self.scene.ee_pose()[0][2] >= self._lift_from + GRASP_LIFT_M:
             self._capture_grasp_region()
@@ -489,8 +493,9 @@ class ObstacleGroundingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         scene = self.scene
         name = str(scene.held_object() or "")
         if not name:
-            self._carried_state = self._carried_record("no_object", "", 0, self._steps,
-                                                       "the gripper closed on something that is not a known object")
+            if self._carried_state["status"] != "no_object":  # since the first try
+                self._carried_state = self._carried_record("no_object", "", 0, self._steps,
+                                                           "the gripper closed on something that is not a known object")
             return
         position, quat = scene.object_poses()[name]
         cloud = GroundedCloud(name, "carried", read_only_points(scene.object_points(name)), "ok")
