@@ -405,7 +405,7 @@ def test_margin_keeps_h_above_it_at_rest() -> None:
 
 
 def simulate(seed: int, mode: str, obstacle_count: int, rotation_speed: float = 0.0, margin: float = 0.0,
-             filtered: bool = True, steps: int = 60) -> tuple[float, int]:
+             filtered: bool = True, steps: int = 60, z_refine: int = 0) -> tuple[float, int]:
     """The filter's own kinematic model: p ← p + dt·a[0:3], R ← exp(dt·r·[a[3:6]]×)R (world frame).
 
     One action unit is 1 m/s (= gain·R·u_v per second) and r = ``rotation_rate`` rad/s. The nominal controller
@@ -414,7 +414,7 @@ def simulate(seed: int, mode: str, obstacle_count: int, rotation_speed: float = 
     overlap; computed without the barrier) and the number of steps the filter intervened.
     """
     rng = np.random.default_rng(seed)
-    cbf = EllipsoidCBF(mode=mode, margin=margin)
+    cbf = EllipsoidCBF(mode=mode, margin=margin, z_refine=z_refine)
     position = np.array([0.0, 0.0, 1.0])
     rotation = axis_angle_to_matrix(rng.normal(size=3) * 0.5) @ GRIPPER_DOWN
     goal = np.array([0.6, 0.0, 1.0]) + rng.normal(size=3) * 0.05
@@ -467,6 +467,28 @@ def test_safety_with_rotating_nominal_and_margin() -> None:
     check_safety(range(2000, 2040), "full", 1, rotation_speed=1.0, margin=0.002)
 
 
+@pytest.mark.parametrize("mode", ["full", "translational"])
+def test_safety_with_the_refined_virtual_vector(mode: str) -> None:
+    check_safety(range(3000, 3100), mode, 1, z_refine=4)
+    check_safety(range(3100, 3120), mode, 3, z_refine=4)
+    check_safety(range(3200, 3240), mode, 1, rotation_speed=1.0, margin=0.002, z_refine=4)
+
+
+def test_z_refine_raises_h_towards_the_distance_and_never_lowers_it() -> None:
+    ee_pos, ee_quat = np.array([0.0, 0.0, 1.0]), matrix_to_quat(GRIPPER_DOWN)
+    for _ in range(20):
+        obstacle = random_ellipsoid(ee_pos + random_unit() * RNG.uniform(0.25, 0.5))
+        ee = EllipsoidCBF().ee_ellipsoid(ee_pos, ee_quat)
+        if contact_function(ee, obstacle) <= 1.05:
+            continue
+        plain = EllipsoidCBF(k=0.0).filter(np.zeros(7), ee_pos, ee_quat, [obstacle])[1].h[0]
+        few = EllipsoidCBF(k=0.0, z_refine=2).filter(np.zeros(7), ee_pos, ee_quat, [obstacle])[1].h[0]
+        many = EllipsoidCBF(k=0.0, z_refine=60).filter(np.zeros(7), ee_pos, ee_quat, [obstacle])[1].h[0]
+        distance = separation_distance(ee, obstacle)
+        assert plain <= few <= many <= distance + 1e-12  # from the centre direction: each step only climbs
+        assert many == pytest.approx(distance, abs=2e-4)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["full", "translational"])
 def test_safety_many_scenarios(mode: str) -> None:
@@ -497,6 +519,9 @@ def test_safety_many_rotating_scenarios() -> None:
         ({"gain": 0}, "gain must be a finite number > 0; got 0"),
         ({"dt": "fast"}, "dt must be a finite number > 0; got 'fast'"),
         ({"margin": -0.01}, "margin must be a finite number >= 0; got -0.01"),
+        ({"z_refine": -1}, "z_refine must be an int >= 0; got -1"),
+        ({"z_refine": 2.5}, "z_refine must be an int >= 0; got 2.5"),
+        ({"z_refine": True}, "z_refine must be an int >= 0; got True"),
         ({"ee_semi_axes": (0.06, 0.0, 0.11)}, r"ee_semi_axes must be > 0; got \[0.06, 0.0, 0.11\]"),
         ({"ee_semi_axes": (0.06, 0.12)}, r"ee_semi_axes must have shape \(3,\); got shape \(2,\)"),
         ({"ee_offset": (0.0, np.inf, 0.0)}, r"ee_offset must be finite; got \[0.0, inf, 0.0\]"),

@@ -223,7 +223,7 @@ def test_the_compiled_rows_are_the_rows_of_barrier_terms() -> None:
         shapes = np.array([shape_entries(obstacle) for obstacle in obstacles])
         packed, rows = _pair_rows(stacked.centers, stacked.rotations, stacked.semi_axes, stacked.levers,
                                   stacked.twist_maps, stacked.drifts, centers, shapes, pairs, zs, action, alpha, margin,
-                                  k, rate)[:2]
+                                  k, rate, 0)[:2]
         count = len(body_rows)
         np.testing.assert_array_equal(packed[8 * count:], action[:6])
         for i, (b, j) in enumerate(zip(body_rows, obstacle_rows)):

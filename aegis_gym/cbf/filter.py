@@ -75,6 +75,7 @@ from aegis_gym.cbf.barrier import pair_terms, shape_entries
 from aegis_gym.cbf.qp import least_violation, problem_lists, solve_motion_rows, solve_rows
 from aegis_gym.geometry import Ellipsoid
 from aegis_gym.checks import finite_array, positive_float, value_text
+from aegis_gym.errors import ConfigError
 from aegis_gym.geometry.rotations import quat_to_matrix_entries
 
 __all__ = [
@@ -344,6 +345,11 @@ class EllipsoidCBF:
         rotation_rate: the model's angular velocity per rotation action unit (rad/s, > 0): 10 =
             OSC_POSE's 0.5 rad target step, consistent with the translation's 1 m/s (default);
             1 = the paper's model, which under-predicts rotations tenfold.
+        z_refine: ascent steps of h over each row's virtual vector at the step's poses before its
+            row is built (int ≥ 0; 0 = the paper's virtual state, which only follows kμ). A
+            virtual vector that lags a turning geometry makes h, and the rows, far more
+            conservative than the ellipsoids' distance; any z is a valid barrier, so the steps
+            only remove that lag (docs/design.md, "The virtual vector's lag").
 
     Each (protected body, obstacle) pair keeps its own z between calls, keyed by the body's
     name and the obstacle's position in the list. When the number of obstacles changes every z
@@ -377,6 +383,7 @@ class EllipsoidCBF:
         action_bound: float = 1.0,
         max_virtual_rate: float = 10.0,
         rotation_rate: float = ROTATION_RATE,
+        z_refine: int = 0,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}; got {mode!r}")
@@ -399,6 +406,9 @@ class EllipsoidCBF:
         self.action_bound = positive_float("action_bound", action_bound)
         self.max_virtual_rate = positive_float("max_virtual_rate", max_virtual_rate)
         self.rotation_rate = positive_float("rotation_rate", rotation_rate)
+        if isinstance(z_refine, bool) or not isinstance(z_refine, (int, np.integer)) or z_refine < 0:
+            raise ConfigError(f"z_refine must be an int >= 0; got {z_refine!r}")
+        self.z_refine = int(z_refine)
         self._semi_axes = semi_axes.reshape(1, 3)
         self._offset = tuple(self.ee_offset.tolist())
         self._weight = PAPER_VELOCITY_WEIGHT / self.gain**2
@@ -566,7 +576,7 @@ class EllipsoidCBF:
         packed, rows, pair_h, h, h_min, body_rows, obstacle_rows = _pair_rows(
             bodies.centers, bodies.rotations, bodies.semi_axes, bodies.levers, bodies.twist_maps, bodies.drifts, centers,
             shapes, _every_pair(len(names), count) if pairs is None else pairs, states, action, self.alpha,
-            self.margin, self.k, self.rotation_rate)
+            self.margin, self.k, self.rotation_rate, self.z_refine)
         if not body_rows.size:  # every pair pruned
             return action.copy(), FilterReport(np.full(count, math.inf), math.inf, False, True, _elapsed_us(start),
                                                0.0, pair_h=np.full((len(names), count), math.inf), protected=names)
@@ -672,7 +682,7 @@ _NO_BODIES = ProtectedBodies((), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.ones(
 
 @numba.njit(cache=True)
 def _pair_rows(centers, rotations, semi_axes, levers, twist_maps, drifts, obstacle_centers, obstacle_shapes, pairs,
-               states, action, alpha, margin, k, rate):
+               states, action, alpha, margin, k, rate, refine):
     """Every row of a step in one compiled call: one row per True entry of ``pairs`` (bodies × obstacles), bodies
     outer; row i is (body ``body_rows[i]``, obstacle ``obstacle_rows[i]``), both returned last.
 
@@ -704,6 +714,9 @@ def _pair_rows(centers, rotations, semi_axes, levers, twist_maps, drifts, obstac
             v2 = obstacle_centers[obstacle, 2] - centers[body, 2]
             norm = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
             z0, z1, z2 = (v0 / norm, v1 / norm, v2 / norm) if norm > 0.0 else (1.0, 0.0, 0.0)
+        if refine:
+            z0, z1, z2 = _climb(flat_rotations[body], inv_semi_axes[body], centers[body], obstacle_centers[obstacle],
+                                obstacle_shapes[obstacle], z0, z1, z2, levers[body], refine)
         h, n0, n1, n2, k0, k1, k2, m0, m1, m2 = pair_terms(flat_rotations[body], inv_semi_axes[body], centers[body],
                                                            obstacle_centers[obstacle], obstacle_shapes[obstacle],
                                                            (z0, z1, z2), levers[body])
@@ -740,6 +753,39 @@ def _pair_rows(centers, rotations, semi_axes, levers, twist_maps, drifts, obstac
         if rows[i, 0] < h_min:
             h_min = rows[i, 0]
     return packed, rows, pair_h, h, h_min, body_rows, obstacle_rows
+
+
+@numba.njit(cache=True)
+def _climb(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape, z0, z1, z2, lever, steps):
+    """Up to ``steps`` ascent steps of h over the unit virtual vector at the current poses (``z_refine``): each turns z
+    along its tangent t = (I − zzᵀ)μ by the largest of 0.4, 0.2, … 0.4/2⁹ rad that raises h, and the climb ends when
+    none does. Every z gives a valid barrier (h ≥ 0 ⇒ the ellipsoids are apart), so the row only gets less
+    conservative: h moves towards the distance, which a virtual vector following kμ lags when the geometry turns."""
+    h, _, _, _, _, _, _, m0, m1, m2 = pair_terms(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape,
+                                                 (z0, z1, z2), lever)
+    if not math.isfinite(h):
+        return z0, z1, z2
+    for _ in range(steps):
+        mu_z = m0 * z0 + m1 * z1 + m2 * z2
+        t0, t1, t2 = m0 - mu_z * z0, m1 - mu_z * z1, m2 - mu_z * z2
+        norm_t = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+        if not norm_t > 0.0:
+            break
+        angle, climbed = 0.4, False
+        for _ in range(10):
+            c, s = math.cos(angle), math.sin(angle) / norm_t
+            y0, y1, y2 = c * z0 + s * t0, c * z1 + s * t1, c * z2 + s * t2
+            norm = math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
+            y0, y1, y2 = y0 / norm, y1 / norm, y2 / norm
+            trial, _, _, _, _, _, _, n0, n1, n2 = pair_terms(rotation, inv_semi_axes, center, obstacle_center,
+                                                             obstacle_shape, (y0, y1, y2), lever)
+            if trial > h:
+                z0, z1, z2, h, m0, m1, m2, climbed = y0, y1, y2, trial, n0, n1, n2, True
+                break
+            angle *= 0.5
+        if not climbed:
+            break
+    return z0, z1, z2
 
 
 @numba.njit(cache=True)

@@ -85,12 +85,14 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             effector's measured twist that the last applied action does not explain becomes the
             drift of the bodies riding on it (gripper, carried object); ``None`` (the paper's
             filter): the command is taken as the motion.
+        z_refine: ascent steps of h over each row's virtual vector before the row is built
+            (:class:`~aegis_gym.cbf.EllipsoidCBF`; 0 = the paper's virtual state).
 
     Raises:
         TypeError: the action space is not a (7,) Box, the env has no scene interface, or
             ``enforce``/``drift`` is not a bool.
-        ValueError: a bad ``mode``, ``rotation``, ``alpha``, ``k``, ``gain``, ``dt``, ``margin`` or
-            ``rotation_rate`` (checked by the filter).
+        ValueError: a bad ``mode``, ``rotation``, ``alpha``, ``k``, ``gain``, ``dt``, ``margin``,
+            ``rotation_rate`` or ``z_refine`` (checked by the filter).
         RuntimeError: on reset/step when the inner env's info has no ``"ellipsoids"``.
 
     Example:
@@ -120,6 +122,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         rotation_rate: float = ROTATION_RATE,
         near_distance: float | None = NEAR_DISTANCE,
         observer: dict[str, Any] | None = None,
+        z_refine: int = 0,
     ) -> None:
         require_pose_actions(env, "CBFActionWrapper")
         require_scene(env, "CBFActionWrapper")
@@ -127,7 +130,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             if not isinstance(value, (bool, np.bool_)):
                 raise TypeError(f"{name} must be a bool, got {value!r}")
         self._filter_kwargs = {"mode": mode, "alpha": alpha, "k": k, "gain": gain, "dt": dt, "margin": margin,
-                               "rotation": rotation, "rotation_rate": rotation_rate}
+                               "rotation": rotation, "rotation_rate": rotation_rate, "z_refine": z_refine}
         self.filter = EllipsoidCBF(**self._filter_kwargs)  # checks mode, rotation and the numbers
         if escape is not None and not isinstance(escape, dict):
             raise TypeError(f"escape must be a dict of StallEscape arguments or None, got {escape!r}")
@@ -138,6 +141,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.utils.RecordConstructorArgs.__init__(
             self, mode=mode, alpha=alpha, k=k, gain=gain, dt=dt, enforce=enforce, margin=margin, rotation=rotation,
             drift=drift, escape=escape, rotation_rate=rotation_rate, near_distance=near_distance, observer=observer,
+            z_refine=z_refine,
         )
         gym.Wrapper.__init__(self, env)
         self.enforce = bool(enforce)

@@ -29,4 +29,5 @@ cbf:                          # CBFActionWrapper
   escape: null                # null: the paper's (a blocked policy stays blocked) | {} : StallEscape defaults (aegis_wb)
   observer: null              # null: the paper's (the command is the motion) | {} : TrackingObserver defaults, tracking_ratio 0.25 (aegis_wb)
   near_distance: 0.15         # m: a (protected ellipsoid, obstacle) pair farther apart than this gets no row that step
+  z_refine: 0                 # ascent steps of h over each row's virtual vector before its row (0: the paper's virtual state)
   enforce: true               # false: record h and the would-be correction, apply the nominal action
