@@ -228,7 +228,7 @@ def test_spaces_unchanged_and_arguments_recorded():
     assert env.spec.additional_wrappers[-1].kwargs == {
         "mode": "translational", "alpha": 4.0, "k": 10.0, "gain": 0.2, "dt": 0.05, "enforce": True, "margin": 0.0,
         "rotation": "keep", "drift": True, "escape": None, "rotation_rate": 10.0, "near_distance": 0.15,
-        "observer": None,
+        "observer": None, "z_refine": 0,
     }
 
 
