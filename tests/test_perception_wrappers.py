@@ -483,3 +483,24 @@ def test_a_grasp_is_captured_once_both_fingers_touch_the_object_and_not_before_t
                         ("held", 6), ("held", 6)]
     assert info["ellipsoids"]["protected_active"].tolist() == [True, True]
 
+
+
+def test_carried_clearance_grows_the_carried_objects_semi_axes_and_bad_values_are_refused():
+    import aegis_gym
+
+    points = np.random.default_rng(2).normal(scale=0.02, size=(40, 3)) + [0.1, 0.0, 0.1]
+    close = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+    slots = []
+    for carried_clearance in (0.0, 0.01):
+        env = EllipsoidFitWrapper(ObstacleGroundingWrapper(GraspingToy.make(points), carried_object=True),
+                                  protect=("gripper", "carried_object"), carried_clearance=carried_clearance)
+        env.reset(seed=0)
+        for _ in range(4):
+            _, _, _, _, info = env.step(close)
+        assert info["grounding"]["carried"]["status"] == "held"
+        slots.append(info["ellipsoids"])
+    np.testing.assert_allclose(slots[1]["protected_semi_axes"][1], slots[0]["protected_semi_axes"][1] + 0.01, atol=1e-15)
+    np.testing.assert_array_equal(slots[1]["protected_center"][1], slots[0]["protected_center"][1])
+    np.testing.assert_array_equal(slots[1]["protected_semi_axes"][0], slots[0]["protected_semi_axes"][0])  # gripper
+    with pytest.raises(ValueError, match="carried_clearance must be a finite number >= 0"):
+        EllipsoidFitWrapper(ObstacleGroundingWrapper(gym.make(aegis_gym.TOY_ID)), carried_clearance=-0.01)

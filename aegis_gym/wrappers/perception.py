@@ -609,6 +609,10 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             hidden ones: 98–100 % of an obstacle's mesh vertices lie inside the fitted ellipsoid
             grown by 1 cm (SafeLIBERO, ``oracle_seg``), and a filter that slides the gripper round
             an obstacle reaches exactly those faces.
+        carried_clearance: metres added to every semi-axis of the carried object's ellipsoid (≥ 0).
+            Its pose is the grasp's, and the object can shift or swing in the fingers, so a layer whose
+            rows let parts come to the margin (``z_refine``) needs room round it
+            (docs/benchmarks.md, "The refined virtual vector").
         max_obstacles: number of obstacle slots in ``info["ellipsoids"]`` (int ≥ 1).
         protect: which parts of the robot are protected: any of ``"gripper"``,
             ``"carried_object"``, ``"arm"``.
@@ -655,6 +659,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         protect: Sequence[str] = ("gripper",),
         gripper_geometry: str = "paper",
         clearance: float = DEFAULT_CLEARANCE,
+        carried_clearance: float = 0.0,
         arm_links: Sequence[str] = ARM_LINKS,
         obstacle_pieces: int = 1,
         link_pieces: int = 1,
@@ -680,6 +685,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         count("link_pieces", link_pieces)
         count("gripper_pieces", gripper_pieces)
         positive_float("clearance", clearance, allow_zero=True)
+        positive_float("carried_clearance", carried_clearance, allow_zero=True)
         if gripper_geometry not in GRIPPER_GEOMETRIES:
             raise ValueError(f"gripper_geometry must be one of {list(GRIPPER_GEOMETRIES)}, got {gripper_geometry!r}")
         if gripper_geometry == "collision_mesh":
@@ -710,6 +716,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             arm_links=links,
             gripper_geometry=gripper_geometry,
             clearance=clearance,
+            carried_clearance=carried_clearance,
             obstacle_pieces=obstacle_pieces,
             link_pieces=link_pieces,
             gripper_pieces=gripper_pieces,
@@ -723,6 +730,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.min_semi_axis = float(min_semi_axis)
         self.max_obstacles = int(max_obstacles)
         self.clearance = float(clearance)
+        self.carried_clearance = float(carried_clearance)
         self.gripper_geometry = gripper_geometry
         self._gripper_mesh: Ellipsoid | None = None  # the collision_mesh gripper in the EE frame, fitted once
         self.protect = protect
@@ -830,7 +838,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             world = fit_mvee(capture.cloud.points, min_semi_axis=self.min_semi_axis)
             rotation = capture.frame_rotation
             self._carried_shape = Ellipsoid(rotation.T @ (world.center - capture.frame_position), rotation.T @ world.rotation,
-                                            world.semi_axes)
+                                            world.semi_axes + self.carried_clearance)
             self._carried_source = capture
         position, quat = scene.ee_pose() if capture.frame == "ee" else scene.object_pose(capture.frame)
         return _posed(self._carried_shape, position, quat)

@@ -10,6 +10,7 @@ fit:                          # EllipsoidFitWrapper
   max_obstacles: 1            # obstacle slots (with_support needs 2)
   gripper_geometry: paper     # paper: ee_semi_axes at ee_offset | collision_mesh: the MVEE of the gripper's meshes | parts: hand and fingers, gripper_pieces each (slots gripper#<i>)
   clearance: 0.0              # m added to every obstacle semi-axis (the cameras see the near faces only)
+  carried_clearance: 0.0      # m added to every semi-axis of the carried object's ellipsoid (it can shift in the grasp)
   ee_semi_axes: [0.06, 0.12, 0.11]   # gripper ellipsoid in the end-effector frame (m); = aegis_gym.geometry.gripper
   ee_offset: [0.0, 0.0, -0.08]
   min_semi_axis: 0.005               # smallest obstacle semi-axis (flat or thin clouds)
