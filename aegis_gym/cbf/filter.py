@@ -74,8 +74,7 @@ import numpy as np
 from aegis_gym.cbf.barrier import pair_terms, shape_entries
 from aegis_gym.cbf.qp import least_violation, problem_lists, solve_motion_rows, solve_rows
 from aegis_gym.geometry import Ellipsoid
-from aegis_gym.checks import finite_array, positive_float, value_text
-from aegis_gym.errors import ConfigError
+from aegis_gym.checks import count, finite_array, positive_float, value_text
 from aegis_gym.geometry.rotations import quat_to_matrix_entries
 
 __all__ = [
@@ -406,9 +405,7 @@ class EllipsoidCBF:
         self.action_bound = positive_float("action_bound", action_bound)
         self.max_virtual_rate = positive_float("max_virtual_rate", max_virtual_rate)
         self.rotation_rate = positive_float("rotation_rate", rotation_rate)
-        if isinstance(z_refine, bool) or not isinstance(z_refine, (int, np.integer)) or z_refine < 0:
-            raise ConfigError(f"z_refine must be an int >= 0; got {z_refine!r}")
-        self.z_refine = int(z_refine)
+        self.z_refine = count("z_refine", z_refine, minimum=0)
         self._semi_axes = semi_axes.reshape(1, 3)
         self._offset = tuple(self.ee_offset.tolist())
         self._weight = PAPER_VELOCITY_WEIGHT / self.gain**2
@@ -714,12 +711,13 @@ def _pair_rows(centers, rotations, semi_axes, levers, twist_maps, drifts, obstac
             v2 = obstacle_centers[obstacle, 2] - centers[body, 2]
             norm = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
             z0, z1, z2 = (v0 / norm, v1 / norm, v2 / norm) if norm > 0.0 else (1.0, 0.0, 0.0)
+        terms = pair_terms(flat_rotations[body], inv_semi_axes[body], centers[body], obstacle_centers[obstacle],
+                           obstacle_shapes[obstacle], (z0, z1, z2), levers[body])
         if refine:
-            z0, z1, z2 = _climb(flat_rotations[body], inv_semi_axes[body], centers[body], obstacle_centers[obstacle],
-                                obstacle_shapes[obstacle], z0, z1, z2, levers[body], refine)
-        h, n0, n1, n2, k0, k1, k2, m0, m1, m2 = pair_terms(flat_rotations[body], inv_semi_axes[body], centers[body],
-                                                           obstacle_centers[obstacle], obstacle_shapes[obstacle],
-                                                           (z0, z1, z2), levers[body])
+            z0, z1, z2, terms = _climb(flat_rotations[body], inv_semi_axes[body], centers[body],
+                                       obstacle_centers[obstacle], obstacle_shapes[obstacle], z0, z1, z2, levers[body],
+                                       terms, refine)
+        h, n0, n1, n2, k0, k1, k2, m0, m1, m2 = terms
         gradient[0], gradient[1], gradient[2], gradient[3], gradient[4], gradient[5] = n0, n1, n2, k0, k1, k2  # g
         constant = alpha * (h - margin)
         for j in range(6):  # g·T, column by column
@@ -756,15 +754,15 @@ def _pair_rows(centers, rotations, semi_axes, levers, twist_maps, drifts, obstac
 
 
 @numba.njit(cache=True)
-def _climb(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape, z0, z1, z2, lever, steps):
+def _climb(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape, z0, z1, z2, lever, terms, steps):
     """Up to ``steps`` ascent steps of h over the unit virtual vector at the current poses (``z_refine``): each turns z
     along its tangent t = (I − zzᵀ)μ by the largest of 0.4, 0.2, … 0.4/2⁹ rad that raises h, and the climb ends when
     none does. Every z gives a valid barrier (h ≥ 0 ⇒ the ellipsoids are apart), so the row only gets less
-    conservative: h moves towards the distance, which a virtual vector following kμ lags when the geometry turns."""
-    h, _, _, _, _, _, _, m0, m1, m2 = pair_terms(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape,
-                                                 (z0, z1, z2), lever)
+    conservative: h moves towards the distance, which a virtual vector following kμ lags when the geometry turns.
+    ``terms`` are :func:`pair_terms` at z; returns the final z and its terms."""
+    h, m0, m1, m2 = terms[0], terms[7], terms[8], terms[9]
     if not math.isfinite(h):
-        return z0, z1, z2
+        return z0, z1, z2, terms
     for _ in range(steps):
         mu_z = m0 * z0 + m1 * z1 + m2 * z2
         t0, t1, t2 = m0 - mu_z * z0, m1 - mu_z * z1, m2 - mu_z * z2
@@ -777,15 +775,15 @@ def _climb(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape, z0,
             y0, y1, y2 = c * z0 + s * t0, c * z1 + s * t1, c * z2 + s * t2
             norm = math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
             y0, y1, y2 = y0 / norm, y1 / norm, y2 / norm
-            trial, _, _, _, _, _, _, n0, n1, n2 = pair_terms(rotation, inv_semi_axes, center, obstacle_center,
-                                                             obstacle_shape, (y0, y1, y2), lever)
-            if trial > h:
-                z0, z1, z2, h, m0, m1, m2, climbed = y0, y1, y2, trial, n0, n1, n2, True
+            trial = pair_terms(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape, (y0, y1, y2), lever)
+            if trial[0] > h:
+                z0, z1, z2, terms, climbed = y0, y1, y2, trial, True
+                h, m0, m1, m2 = trial[0], trial[7], trial[8], trial[9]
                 break
             angle *= 0.5
         if not climbed:
             break
-    return z0, z1, z2
+    return z0, z1, z2, terms
 
 
 @numba.njit(cache=True)
