@@ -64,7 +64,7 @@ def test_default_is_scripted_spatial_task2_level_ii_three_episodes_without_filte
     assert "filter" not in cfg
     plan = plan_episodes(cfg["env"])
     assert [(i.scenario.suite, i.scenario.task, i.scenario.level, i.episode) for i in plan] == [
-        ("spatial", 2, "II", 0), ("spatial", 2, "II", 1), ("spatial", 2, "II", 4)]
+        ("spatial", 2, "II", 1), ("spatial", 2, "II", 4), ("spatial", 2, "II", 6)]
     assert method_names(cfg) == {"policy": "scripted", "filter": "none", "perception": "none", "variant": ""}
     with_filter = OmegaConf.to_container(_compose(["+filter=aegis"]), resolve=True)
     assert method_names(with_filter) == {"policy": "scripted", "filter": "aegis", "perception": "oracle_seg",

@@ -27,6 +27,7 @@ def test_aegis_wb_protects_the_whole_robot_against_the_obstacle_and_its_pedestal
     assert safety["fit"]["protect"] == ["gripper", "carried_object", "arm"] and safety["fit"]["max_obstacles"] == 4
     assert safety["fit"]["obstacle_pieces"] == 2 and safety["fit"]["link_pieces"] == 3  # obstacle + pedestal, 2 pieces each
     assert safety["fit"]["gripper_geometry"] == "parts" and safety["cbf"]["escape"] == {}
+    assert safety["cbf"]["z_refine"] == 4 and safety["fit"]["carried_clearance"] == 0.01  # the virtual vector's lag
     settings = RunSettings.from_config(cfg, run_dir="/tmp/unused")
     # the filter's grounding arguments are merged over the perception preset's
     assert settings.safety.grounding["obstacle_set"] == "with_support"
@@ -41,6 +42,7 @@ def test_the_papers_layers_stay_gripper_only(name):
     assert settings.safety.fit["gripper_geometry"] == "paper" and settings.safety.cbf.get("escape") is None
     assert settings.safety.fit["obstacle_pieces"] == 1 and settings.safety.fit["link_pieces"] == 1
     assert settings.safety.grounding["obstacle_set"] == "identified" and settings.safety.grounding["carried_object"] is False
+    assert settings.safety.cbf["z_refine"] == 0 and settings.safety.fit["carried_clearance"] == 0.0  # the paper's virtual state
 
 
 @pytest.mark.parametrize(

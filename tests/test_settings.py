@@ -28,7 +28,7 @@ def test_the_default_config_parses_into_typed_fields():
     s = settings()
     assert (s.workers, s.seed, s.progress, s.safety, s.retry_errors) == (1, 0, True, None, True)
     assert (s.env.id, s.env.scenario_args, s.env.horizon, s.env.episodes) == (
-        "aegis_gym/SafeLIBERO-v0", ("suite", "task", "level"), None, [0, 1, 4])
+        "aegis_gym/SafeLIBERO-v0", ("suite", "task", "level"), None, [1, 4, 6])
     assert s.policy.name == "scripted" and s.policy.target == {"_target_": MAKE_POLICY, "name": "scripted"}
     assert s.method == {"policy": "scripted", "filter": "none", "perception": "none", "variant": ""}
     assert s.output.sample_episodes == 2 and s.output.video is False and "policy.host" in s.resume_ignore

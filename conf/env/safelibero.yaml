@@ -5,10 +5,10 @@ scenarios: aegis_gym.envs:list_scenarios   # the 32 valid (suite, task, level) c
 scenario_args: [suite, task, level]         # scenario fields passed to gymnasium.make
 episodes_per_scenario: 50                   # init states per scenario ("all")
 # Selection: a list, a single value or `all`; episodes also as "start:stop[:step]".
-suites: [spatial]             # spatial | object | goal | long (default: spatial task 2 level II, episodes 0, 1, 4, where the
+suites: [spatial]             # spatial | object | goal | long (default: spatial task 2 level II, episodes 1, 4, 6, where the
 tasks: [2]                    #   bare expert hits the obstacle in all three and +filter=aegis_wb in none); 0..3 (goal task 3 is a different task at level II)
 levels: [II]                  # I (obstacle near the target) | II (on the motion path)
-episodes: [0, 1, 4]
+episodes: [1, 4, 6]
 horizon: null                 # policy steps; null = the suite's (300, long 550)
 data_root: null               # the SafeLIBERO data pack; null = $AEGIS_SAFELIBERO_ROOT or `aegis-gym download`'s folder
 kwargs:                       # the rest of SafeLiberoEnv's arguments
