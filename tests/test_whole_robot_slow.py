@@ -142,7 +142,8 @@ def test_the_readme_main_job_shows_the_bare_expert_colliding_and_aegis_wb_not(tm
     assert len(outcomes["bare"]) == len(outcomes["aegis_wb"]) == 3
     assert all(r["collided_displacement"] and r["collision_cause"] == "carried_object" for r in outcomes["bare"])
     assert not any(r["collided_displacement"] or r["collided_contact"] for r in outcomes["aegis_wb"])
-    assert sum(r["success"] for r in outcomes["aegis_wb"]) >= sum(r["success"] for r in outcomes["bare"])
+    assert all(r["success"] for r in outcomes["aegis_wb"])  # the README's CAR 100 %, TSR 100 %
+    assert sum(r["success"] for r in outcomes["bare"]) < 3  # ... where the bare expert fails one
 
 
 @pytest.mark.slow
