@@ -112,22 +112,12 @@ def pair_terms(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape,
     (:mod:`aegis_gym.cbf.filter`); the arguments are the flat entries :func:`barrier_terms` lists,
     as tuples or 1-D arrays. NaN throughout where d or t is 0.
     """
-    s00, s01, s02, s11, s12, s22 = (obstacle_shape[0], obstacle_shape[1], obstacle_shape[2], obstacle_shape[3],
-                                    obstacle_shape[4], obstacle_shape[5])
     z0, z1, z2 = z[0], z[1], z[2]
-    e0, e1, e2 = obstacle_center[0] - center[0], obstacle_center[1] - center[1], obstacle_center[2] - center[2]
-    a0, a1, a2 = _inverse_radius_times(rotation, inv_semi_axes, z0, z1, z2)
-    d = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-    sa0 = s00 * a0 + s01 * a1 + s02 * a2
-    sa1 = s01 * a0 + s11 * a1 + s12 * a2
-    sa2 = s02 * a0 + s12 * a1 + s22 * a2
-    t = math.sqrt(a0 * sa0 + a1 * sa1 + a2 * sa2)
-    if d == 0.0 or t == 0.0:
+    h, e0, e1, e2, a0, a1, a2, sa0, sa1, sa2, t, ea, inv_d = _h_terms(rotation, inv_semi_axes, center, obstacle_center,
+                                                                      obstacle_shape, z0, z1, z2)
+    if inv_d != inv_d:  # d or t is 0
         nan = math.nan
         return nan, nan, nan, nan, nan, nan, nan, nan, nan, nan
-    ea = e0 * a0 + e1 * a1 + e2 * a2
-    inv_d = 1.0 / d
-    h = (ea - t - 1.0) * inv_d
     inv_sigma = inv_d / t
     rho_d3 = (1.0 - ea + t) * inv_d * inv_d * inv_d
     g0 = e0 * inv_d - sa0 * inv_sigma + rho_d3 * a0
@@ -141,6 +131,33 @@ def pair_terms(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape,
     k1 = (m2 * z0 - m0 * z2) - (g2 * a0 - g0 * a2) + (l2 * n0 - l0 * n2)
     k2 = (m0 * z1 - m1 * z0) - (g0 * a1 - g1 * a0) + (l0 * n1 - l1 * n0)
     return h, n0, n1, n2, k0, k1, k2, m0, m1, m2
+
+
+@numba.njit(cache=True, inline="always")
+def pair_h(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape, z0, z1, z2):
+    """h alone, exactly as :func:`pair_terms` computes it (NaN where d or t is 0): the filter's trial virtual vectors
+    (``z_refine``) need only h."""
+    return _h_terms(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape, z0, z1, z2)[0]
+
+
+@numba.njit(cache=True, inline="always")
+def _h_terms(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape, z0, z1, z2):
+    """h and the intermediate terms :func:`pair_terms` goes on from: (h, e (3), a = Q̄ᵢ⁻¹z (3), Q̄ⱼ²a (3), t, e·a,
+    1/d), with h and 1/d NaN where d or t is 0."""
+    s00, s01, s02, s11, s12, s22 = (obstacle_shape[0], obstacle_shape[1], obstacle_shape[2], obstacle_shape[3],
+                                    obstacle_shape[4], obstacle_shape[5])
+    e0, e1, e2 = obstacle_center[0] - center[0], obstacle_center[1] - center[1], obstacle_center[2] - center[2]
+    a0, a1, a2 = _inverse_radius_times(rotation, inv_semi_axes, z0, z1, z2)
+    d = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    sa0 = s00 * a0 + s01 * a1 + s02 * a2
+    sa1 = s01 * a0 + s11 * a1 + s12 * a2
+    sa2 = s02 * a0 + s12 * a1 + s22 * a2
+    t = math.sqrt(a0 * sa0 + a1 * sa1 + a2 * sa2)
+    ea = e0 * a0 + e1 * a1 + e2 * a2
+    if d == 0.0 or t == 0.0:
+        return math.nan, e0, e1, e2, a0, a1, a2, sa0, sa1, sa2, t, ea, math.nan
+    inv_d = 1.0 / d
+    return (ea - t - 1.0) * inv_d, e0, e1, e2, a0, a1, a2, sa0, sa1, sa2, t, ea, inv_d
 
 
 @numba.njit(cache=True, inline="always")

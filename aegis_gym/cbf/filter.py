@@ -71,7 +71,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from aegis_gym.cbf.barrier import pair_terms, shape_entries
+from aegis_gym.cbf.barrier import pair_h, pair_terms, shape_entries
 from aegis_gym.cbf.qp import least_violation, problem_lists, solve_motion_rows, solve_rows
 from aegis_gym.geometry import Ellipsoid
 from aegis_gym.checks import count, finite_array, positive_float, value_text
@@ -753,6 +753,12 @@ def _pair_rows(centers, rotations, semi_axes, levers, twist_maps, drifts, obstac
     return packed, rows, pair_h, h, h_min, body_rows, obstacle_rows
 
 
+_CLIMB_TRIALS = 10
+_CLIMB_ANGLES = tuple(0.4 * 0.5**trial for trial in range(_CLIMB_TRIALS))  # rad: 0.4, 0.2, ... 0.4/2⁹
+_CLIMB_COS = tuple(math.cos(angle) for angle in _CLIMB_ANGLES)  # constants of the compiled climb
+_CLIMB_SIN = tuple(math.sin(angle) for angle in _CLIMB_ANGLES)
+
+
 @numba.njit(cache=True)
 def _climb(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape, z0, z1, z2, lever, terms, steps):
     """Up to ``steps`` ascent steps of h over the unit virtual vector at the current poses (``z_refine``): each turns z
@@ -769,18 +775,17 @@ def _climb(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape, z0,
         norm_t = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
         if not norm_t > 0.0:
             break
-        angle, climbed = 0.4, False
-        for _ in range(10):
-            c, s = math.cos(angle), math.sin(angle) / norm_t
+        climbed = False
+        for trial in range(_CLIMB_TRIALS):
+            c, s = _CLIMB_COS[trial], _CLIMB_SIN[trial] / norm_t
             y0, y1, y2 = c * z0 + s * t0, c * z1 + s * t1, c * z2 + s * t2
             norm = math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
             y0, y1, y2 = y0 / norm, y1 / norm, y2 / norm
-            trial = pair_terms(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape, (y0, y1, y2), lever)
-            if trial[0] > h:
-                z0, z1, z2, terms, climbed = y0, y1, y2, trial, True
-                h, m0, m1, m2 = trial[0], trial[7], trial[8], trial[9]
+            if pair_h(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape, y0, y1, y2) > h:
+                terms = pair_terms(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape, (y0, y1, y2), lever)
+                z0, z1, z2, climbed = y0, y1, y2, True
+                h, m0, m1, m2 = terms[0], terms[7], terms[8], terms[9]
                 break
-            angle *= 0.5
         if not climbed:
             break
     return z0, z1, z2, terms
