@@ -489,6 +489,20 @@ def test_z_refine_raises_h_towards_the_distance_and_never_lowers_it() -> None:
         assert many == pytest.approx(distance, abs=2e-4)
 
 
+def test_the_climbs_h_alone_is_pair_terms_h_bit_for_bit() -> None:
+    """z_refine's trials compute h with ``pair_h``; an accepted trial's row uses ``pair_terms``: the two must agree."""
+    from aegis_gym.cbf.barrier import pair_h, pair_terms, shape_entries
+
+    for index in range(200):
+        ee, obstacle = random_ellipsoid(RNG.normal(size=3) * 0.2), random_ellipsoid(RNG.normal(size=3) * 0.2)
+        z = random_unit() if index % 50 else np.zeros(3)  # z = 0: d = 0, both NaN
+        args = (tuple(ee.rotation.ravel()), tuple(1.0 / ee.semi_axes), tuple(ee.center), tuple(obstacle.center),
+                shape_entries(obstacle))
+        terms = pair_terms(*args, tuple(z), (0.0, 0.0, 0.0))
+        alone = pair_h(*args, *z)
+        assert alone == terms[0] or (np.isnan(alone) and np.isnan(terms).all())
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["full", "translational"])
 def test_safety_many_scenarios(mode: str) -> None:

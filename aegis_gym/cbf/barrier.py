@@ -36,7 +36,7 @@ from scipy.optimize import minimize
 from aegis_gym.geometry import Ellipsoid
 from aegis_gym.checks import finite_array
 
-__all__ = ["BarrierTerms", "BarrierValue", "barrier", "barrier_terms", "pair_terms", "separation_distance"]
+__all__ = ["BarrierTerms", "BarrierValue", "barrier", "barrier_terms", "pair_h", "pair_terms", "separation_distance"]
 
 Vector3 = tuple[float, float, float]
 
