@@ -5,6 +5,9 @@
 
 from __future__ import annotations
 
+import os
+import sys
+
 import hydra
 from omegaconf import DictConfig
 
@@ -13,7 +16,10 @@ from omegaconf import DictConfig
 def main(cfg: DictConfig) -> None:
     from aegis_gym.pipeline import run
 
-    run(cfg)
+    try:
+        run(cfg)
+    except BrokenPipeError:  # the reader of stdout left (`python run.py | head`): the run's files are complete
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # the exit's flush must not fail again
 
 
 if __name__ == "__main__":

@@ -41,6 +41,18 @@ def test_a_run_prints_the_table_and_its_path_and_nothing_else(tmp_path, safety):
     assert out.stderr.splitlines()[0] == f"aegis_gym: 2 episodes selected, 0 already in {tmp_path}, 2 to run"
 
 
+def test_a_reader_that_leaves_early_ends_the_run_quietly(tmp_path):
+    """``python run.py | head -0``: the reader closes the pipe before the table comes."""
+    job = subprocess.Popen([sys.executable, "run.py", "env=toy", "policy=zero", "env.episodes=0:2", "progress=false",
+                            f"hydra.run.dir={tmp_path}"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True)
+    job.stdout.close()
+    stderr = job.stderr.read()
+    assert job.wait(timeout=300) == 0, stderr
+    assert "Traceback" not in stderr and "Error" not in stderr, stderr
+    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 2  # the results are complete
+
+
 def test_a_multirun_with_the_report_callback_is_clean(tmp_path):
     out = main_job("-m", "env=toy", "policy=random", "env.episodes=[0]", "+filter=aegis,aegis_t", "progress=false",
                    f"hydra.sweep.dir={tmp_path}")
