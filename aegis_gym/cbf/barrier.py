@@ -115,7 +115,7 @@ def pair_terms(rotation, inv_semi_axes, center, obstacle_center, obstacle_shape,
     z0, z1, z2 = z[0], z[1], z[2]
     h, e0, e1, e2, a0, a1, a2, sa0, sa1, sa2, t, ea, inv_d = _h_terms(rotation, inv_semi_axes, center, obstacle_center,
                                                                       obstacle_shape, z0, z1, z2)
-    if inv_d != inv_d:  # d or t is 0
+    if inv_d != inv_d:  # d or t is 0 (or NaN): every term NaN
         nan = math.nan
         return nan, nan, nan, nan, nan, nan, nan, nan, nan, nan
     inv_sigma = inv_d / t
