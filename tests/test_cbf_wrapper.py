@@ -30,6 +30,8 @@ CBF_TYPES = {
     "intervention_count": int,
     "escaping": bool,
     "escape_count": int,
+    "release_held": bool,
+    "release_held_count": int,
     "disturbance": np.ndarray,
     "enforced": bool,
 }
@@ -228,7 +230,7 @@ def test_spaces_unchanged_and_arguments_recorded():
     assert env.spec.additional_wrappers[-1].kwargs == {
         "mode": "translational", "alpha": 4.0, "k": 10.0, "gain": 0.2, "dt": 0.05, "enforce": True, "margin": 0.0,
         "rotation": "keep", "drift": True, "escape": None, "rotation_rate": 10.0, "near_distance": 0.15,
-        "observer": None, "z_refine": 0,
+        "observer": None, "z_refine": 0, "release_guard": False,
     }
 
 
@@ -265,10 +267,23 @@ def test_bad_construction_raises():
         CBFActionWrapper(ToyEllipsoidEnv(), alpha=0.0)
     with pytest.raises(TypeError, match="enforce must be a bool"):
         CBFActionWrapper(ToyEllipsoidEnv(), enforce="no")
+    with pytest.raises(TypeError, match="release_guard must be a bool"):
+        CBFActionWrapper(ToyEllipsoidEnv(), release_guard="yes")
     with pytest.raises(TypeError, match="observer must be a dict"):
         CBFActionWrapper(ToyEllipsoidEnv(), observer=True)
     with pytest.raises(ValueError, match="tracking_ratio"):
         CBFActionWrapper(ToyEllipsoidEnv(), observer={"tracking_ratio": -1.0})
+
+
+def test_the_release_guard_passes_the_gripper_command_when_nothing_is_carried():
+    env = CBFActionWrapper(TrueEllipsoids(ToyEllipsoidEnv()), release_guard=True)  # the toy has no carried object
+    _, info = env.reset(seed=0)
+    assert info["cbf"]["release_held"] is False and info["cbf"]["release_held_count"] == 0
+    action = env.unwrapped.nominal_action()
+    action[6] = -1.0
+    _, _, _, _, info = env.step(action)
+    assert info["cbf"]["safe_action"][6] == -1.0
+    assert info["cbf"]["release_held"] is False and info["cbf"]["release_held_count"] == 0
 
 
 def test_bad_action_shape_raises():

@@ -30,8 +30,8 @@ RECORD_FIELDS = {
     "variant", "success", "steps", "horizon", "collided_displacement", "collided_contact",
     "first_step_displacement", "first_step_contact", "contact_count", "displacement", "collision_cause",
     "collision_body", "h_min", "h_min_gripper", "h_min_carried_object", "h_min_arm",
-    "intervention_count", "wall_s", "policy_ms", "filter_us", "perception_ms", "action_clipped_steps",
-    "action_max_overshoot", "rendered_steps", "status", "error",
+    "intervention_count", "release_held_steps", "wall_s", "policy_ms", "filter_us", "perception_ms",
+    "action_clipped_steps", "action_max_overshoot", "rendered_steps", "status", "error",
 }
 
 

@@ -80,6 +80,22 @@ def test_a_collision_the_bare_expert_makes_with_the_arm_or_its_load_is_prevented
     assert np.isfinite(safe["cbf"]["h_min"]) and safe["cbf"]["intervention_count"] > 0
 
 
+@pytest.mark.slow
+@pytest.mark.ci
+def test_the_release_guard_keeps_a_bowl_held_over_the_obstacle_instead_of_dropping_it_on_it():
+    # goal/1/II ep 5: the red mug stands beside the bowl's place on the cabinet; the layer stops the bowl over
+    # it, and the expert, stalled there, opens the gripper: the dropped bowl knocks the mug over
+    dropped, _ = run_expert({**WHOLE_ROBOT, "cbf": {**WHOLE_ROBOT["cbf"], "release_guard": False}}, "goal", 1, "II", 5)
+    assert dropped["collision"]["collision_cause"] == "other", dropped["collision"]
+    assert dropped["collision"]["collision_body"] == "akita_black_bowl_1"
+    assert dropped["cbf"]["release_held_count"] == 0
+    held, _ = run_expert(WHOLE_ROBOT, "goal", 1, "II", 5)
+    assert not held["collision"]["collided"], held["collision"]
+    assert held["cbf"]["release_held_count"] > 0
+    assert held["cbf"]["release_held"] and held["cbf"]["safe_action"][6] == 1.0  # still holding at the end
+    assert held["grounding"]["carried"]["status"] == "held"
+
+
 def covered(slots: dict, rows: list[int], world: np.ndarray) -> np.ndarray:
     """Which of the world points lie in one of the protected slots ``rows``."""
     inside = np.zeros(len(world), dtype=bool)

@@ -199,6 +199,7 @@ def _outcome(env: Any, info: dict[str, Any], stats: _Stats) -> dict[str, Any]:
         "h_min": _finite_or_none(stats.h_min),
         **{f"h_min_{part}": _finite_or_none(value) for part, value in stats.h_min_parts.items()},
         "intervention_count": int(cbf["intervention_count"]) if cbf is not None else 0,
+        "release_held_steps": int(cbf["release_held_count"]) if cbf is not None else 0,
         "filter_us": float(np.mean(stats.solve_us)) if stats.solve_us else None,
         "perception_ms": float(grounding["time_ms"]) if grounding is not None else None,
         "action_clipped_steps": stats.clipped_steps,
@@ -227,8 +228,8 @@ def mark_failed(record: dict[str, Any], error: BaseException) -> dict[str, Any]:
         success=False, steps=0, horizon=0, collided_displacement=False, collided_contact=False,
         first_step_displacement=-1, first_step_contact=-1, contact_count=0, displacement=0.0,
         collision_cause="none", collision_body="", h_min=None,
-        intervention_count=0, filter_us=None, perception_ms=None, action_clipped_steps=0, action_max_overshoot=0.0,
-        rendered_steps=0, status="error", error=_error_text(error),
+        intervention_count=0, release_held_steps=0, filter_us=None, perception_ms=None, action_clipped_steps=0,
+        action_max_overshoot=0.0, rendered_steps=0, status="error", error=_error_text(error),
     )
     record.setdefault("wall_s", 0.0)
     record.setdefault("policy_ms", None)

@@ -24,6 +24,8 @@ PROTECTED_FIELDS = ("protected_names", "protected_twist", "protected_active", "p
                     "protected_rotation", "protected_semi_axes")
 _PROTECTED_KEYS = frozenset(PROTECTED_FIELDS)
 EE_TWIST = "ee"
+CARRIED_SLOT = "carried_object"
+"""The protected slot of the held object (:class:`~aegis_gym.wrappers.EllipsoidFitWrapper` names it so)."""
 NEAR_DISTANCE = 0.15
 """m. OSC_POSE moves the arm ≈ 0.25 m/s per action unit (the forearm up to ≈ 0.5 m/s with a fast wrist
 turn): 0.15 m is more than a control step can cover several times over."""
@@ -53,7 +55,8 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ``h_min``, ``h_pairs`` (protected slot × obstacle slot), ``binding`` (the protected slot
     whose row bound the action, "" if none), ``intervened``, ``feasible``, ``fallback``,
     ``rows_used``, ``nominal_action``, ``safe_action``, ``correction_norm``, ``solve_us``,
-    ``active``, ``intervention_count``, ``escaping``, ``escape_count`` and ``enforced``. On a step, the barrier values are those
+    ``active``, ``intervention_count``, ``escaping``, ``escape_count``, ``release_held``,
+    ``release_held_count`` and ``enforced``. On a step, the barrier values are those
     *before* the step: the values the step's action was filtered with. On reset the action fields
     are zeros, ``active`` is False and the barrier values are the reset state's with the filter's
     initial virtual vectors (the centre-to-centre directions).
@@ -87,6 +90,13 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             filter): the command is taken as the motion.
         z_refine: ascent steps of h over each row's virtual vector before the row is built
             (:class:`~aegis_gym.cbf.EllipsoidCBF`; 0 = the paper's virtual state).
+        release_guard: keep the gripper closed while opening it would drop the carried object onto an
+            obstacle: the policy commands open (gripper ≤ 0) while the ``carried_object`` slot is
+            active, and the carried ellipsoid's centre lies over an obstacle ellipsoid (the vertical
+            line through it meets that ellipsoid, whose top is below the centre). The layer then
+            sends +1 (closed) instead, flags ``release_held`` and counts the step as an intervention;
+            the object is let go as soon as the policy opens with it elsewhere. ``False`` = the
+            paper's layer (the gripper command always passes).
 
     Raises:
         TypeError: the action space is not a (7,) Box, the env has no scene interface, or
@@ -123,10 +133,11 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         near_distance: float | None = NEAR_DISTANCE,
         observer: dict[str, Any] | None = None,
         z_refine: int = 0,
+        release_guard: bool = False,
     ) -> None:
         require_pose_actions(env, "CBFActionWrapper")
         require_scene(env, "CBFActionWrapper")
-        for name, value in (("enforce", enforce), ("drift", drift)):
+        for name, value in (("enforce", enforce), ("drift", drift), ("release_guard", release_guard)):
             if not isinstance(value, (bool, np.bool_)):
                 raise TypeError(f"{name} must be a bool, got {value!r}")
         self._filter_kwargs = {"mode": mode, "alpha": alpha, "k": k, "gain": gain, "dt": dt, "margin": margin,
@@ -141,11 +152,13 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.utils.RecordConstructorArgs.__init__(
             self, mode=mode, alpha=alpha, k=k, gain=gain, dt=dt, enforce=enforce, margin=margin, rotation=rotation,
             drift=drift, escape=escape, rotation_rate=rotation_rate, near_distance=near_distance, observer=observer,
-            z_refine=z_refine,
+            z_refine=z_refine, release_guard=release_guard,
         )
         gym.Wrapper.__init__(self, env)
         self.enforce = bool(enforce)
         self.drift = bool(drift)
+        self.release_guard = bool(release_guard)
+        self._held_count = 0
         self.near_distance = None if near_distance is None else positive_float("near_distance", near_distance)
         self._obstacle_rows: bytes | None = None  # the valid obstacle rows the obstacles below were built from
         self._obstacles: list[Ellipsoid] = []
@@ -170,6 +183,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         offset = quat_to_matrix(quat).T @ (np.asarray(ellipsoids["ee_center"]) - position)
         self.filter = EllipsoidCBF(**self._filter_kwargs, ee_semi_axes=ellipsoids["ee_semi_axes"], ee_offset=offset)
         self._intervention_count = 0
+        self._held_count = 0
         if self.escape is not None:
             self.escape.reset()
         if self.observer is not None:
@@ -183,7 +197,8 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         h = pairs.min(axis=0) if ellipsoids else np.full(len(self._obstacles), np.inf)
         report = FilterReport(h, float(h.min(initial=np.inf)), False, True, 0.0, 0.0, pair_h=pairs,
                               protected=protected.names)
-        info["cbf"] = self._record(np.zeros(7), np.zeros(7), report, active=False, intervened=False, escaping=False)
+        info["cbf"] = self._record(np.zeros(7), np.zeros(7), report, active=False, intervened=False, escaping=False,
+                                   held=False)
         return obs, info
 
     def step(self, action):
@@ -204,7 +219,12 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             safe, report = self.filter.filter_protected(reference, (), ())
         if self.escape is not None:
             self.escape.update(nominal, safe, intervened=report.intervened)
-        intervened = bool(report.intervened) or escaping
+        held = self.release_guard and safe[6] <= 0.0 and self._drop_lands_on_obstacle()
+        if held:
+            safe = safe.copy()
+            safe[6] = 1.0
+            self._held_count += 1
+        intervened = bool(report.intervened) or escaping or held
         self._intervention_count += intervened
         applied = safe if self.enforce else nominal
         if self.observer is not None:
@@ -212,7 +232,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         obs, reward, terminated, truncated, info = self.env.step(applied)
         self._read(info)
         info["cbf"] = self._record(received, safe, report, active=active, intervened=intervened, escaping=escaping,
-                                   disturbance=disturbance)
+                                   held=held, disturbance=disturbance)
         return obs, reward, terminated, truncated, info
 
     def _read(self, info: dict[str, Any]) -> dict[str, Any]:
@@ -275,8 +295,18 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._body_names = tuple([names[row] for row in rows.tolist()])
         return ProtectedBodies(self._body_names, *arrays), pairs if prune else None
 
+    def _drop_lands_on_obstacle(self) -> bool:
+        """Whether the carried object, let go now, would land on an obstacle (``release_guard``): its ellipsoid's
+        centre lies over an obstacle ellipsoid (inside its shadow on the horizontal plane, above its top)."""
+        row = self._slot_rows.get(CARRIED_SLOT)
+        slots = self._protected
+        if row is None or not self._obstacles or not slots["protected_active"][row]:
+            return False
+        center = np.asarray(slots["protected_center"][row], dtype=np.float64)
+        return any(_over(center, obstacle) for obstacle in self._obstacles)
+
     def _record(self, nominal: np.ndarray, safe: np.ndarray, report: FilterReport, *, active: bool, intervened: bool,
-                escaping: bool, disturbance: np.ndarray | None = None) -> dict[str, Any]:
+                escaping: bool, held: bool, disturbance: np.ndarray | None = None) -> dict[str, Any]:
         """``info["cbf"]``; ``nominal`` and ``disturbance`` are fresh arrays nothing else keeps."""
         rows = (self._body_rows if report.protected is self._body_names
                 else np.array([self._slot_rows[name] for name in report.protected], dtype=np.int64))
@@ -303,9 +333,29 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "intervention_count": self._intervention_count,
             "escaping": escaping,
             "escape_count": self.escape.count if self.escape is not None else 0,
+            "release_held": held,
+            "release_held_count": self._held_count,
             "disturbance": _NO_TWIST.copy() if disturbance is None else disturbance,
             "enforced": self.enforce,
         }
+
+
+def _over(point: np.ndarray, obstacle: Ellipsoid) -> bool:
+    """Whether ``point`` lies over ``obstacle``: the vertical line through it meets the ellipsoid (the point's
+    horizontal offset d from the centre has dᵀ S⁻¹ d ≤ 1, S the xy block of Q̄², the shadow's ellipse) and the
+    ellipsoid's top (its centre's height plus √(Q̄²)₂₂) is below the point.
+
+    Example:
+        >>> mug = Ellipsoid(np.array([0.0, 0.0, 1.0]), np.eye(3), np.array([0.04, 0.04, 0.06]))
+        >>> _over(np.array([0.03, 0.0, 1.1]), mug), _over(np.array([0.05, 0.0, 1.1]), mug)  # in its 4 cm shadow?
+        (True, False)
+        >>> _over(np.array([0.0, 0.0, 1.05]), mug)  # beside its top (1.06), not over it
+        False
+    """
+    spread = obstacle.radius_matrix @ obstacle.radius_matrix
+    offset = point[:2] - obstacle.center[:2]
+    return bool(obstacle.center[2] + math.sqrt(spread[2, 2]) < point[2]
+                and offset @ np.linalg.solve(spread[:2, :2], offset) <= 1.0)
 
 
 # never written: inputs of the kernels below (writable, so that they share the compiled code of the other inputs)

@@ -31,4 +31,5 @@ cbf:                          # CBFActionWrapper
   observer: null              # null: the paper's (the command is the motion) | {} : TrackingObserver defaults, tracking_ratio 0.25 (aegis_wb)
   near_distance: 0.15         # m: a (protected ellipsoid, obstacle) pair farther apart than this gets no row that step
   z_refine: 0                 # ascent steps of h over each row's virtual vector before its row (0: the paper's virtual state)
+  release_guard: false        # true: the gripper stays closed while opening would drop the carried object on an obstacle
   enforce: true               # false: record h and the would-be correction, apply the nominal action

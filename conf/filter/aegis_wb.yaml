@@ -22,3 +22,4 @@ cbf:
   observer: {}                # the end effector's measured motion the last action does not explain is its drift
   margin: 0.001               # 1 mm: the one-step lag of the observer after a sudden command (docs/design.md, "The tracking observer")
   z_refine: 4                 # each row's virtual vector climbs to the ellipsoids' distance first (docs/design.md, "The virtual vector's lag")
+  release_guard: true         # the carried object is not let go over an obstacle (docs/design.md, "The release guard")
