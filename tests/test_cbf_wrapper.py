@@ -284,6 +284,10 @@ def test_the_release_guard_passes_the_gripper_command_when_nothing_is_carried():
     _, _, _, _, info = env.step(action)
     assert info["cbf"]["safe_action"][6] == -1.0
     assert info["cbf"]["release_held"] is False and info["cbf"]["release_held_count"] == 0
+    action[6] = 1.0  # a closing command is never checked
+    _, _, _, _, info = env.step(action)
+    check_types(info)
+    assert info["cbf"]["safe_action"][6] == 1.0 and info["cbf"]["release_held"] is False
 
 
 def test_bad_action_shape_raises():

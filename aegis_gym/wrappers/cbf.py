@@ -219,7 +219,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             safe, report = self.filter.filter_protected(reference, (), ())
         if self.escape is not None:
             self.escape.update(nominal, safe, intervened=report.intervened)
-        held = self.release_guard and safe[6] <= 0.0 and self._drop_lands_on_obstacle()
+        held = self.release_guard and float(safe[6]) <= 0.0 and self._drop_lands_on_obstacle()
         if held:
             safe = safe.copy()
             safe[6] = 1.0
