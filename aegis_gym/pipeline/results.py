@@ -9,9 +9,10 @@ Record fields (see docs/pipeline.md): scenario (``suite``, ``task``, ``level``, 
 ``instruction``, ``episode``), method (``policy``, ``filter``, ``perception``, ``variant``),
 outcome (``success``, ``steps``, ``horizon``, ``collided_displacement``, ``collided_contact``,
 ``first_step_displacement``, ``first_step_contact``, ``contact_count``, ``displacement``,
-``collision_cause``, ``collision_body``, ``h_min``, ``intervention_count``, ``release_held_steps``), the policy
-boundary (``action_clipped_steps``,
-``action_max_overshoot``), timings (``wall_s``, ``policy_ms``, ``filter_us``, ``perception_ms``) and ``status`` (``ok``/``error``) with ``error`` (the error text, "" when ok).
+``collision_cause``, ``collision_body``, ``h_min``, ``intervention_count``, ``release_held_steps``), the
+policy boundary (``action_clipped_steps``, ``action_max_overshoot``), timings (``wall_s``, ``policy_ms``,
+``filter_us``, ``perception_ms``) and ``status`` (``ok``/``error``) with ``error`` (the error text, "" when
+ok).
 """
 
 from __future__ import annotations
