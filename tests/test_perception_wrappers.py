@@ -185,11 +185,13 @@ def test_fit_runs_only_when_grounding_updates(monkeypatch):
     monkeypatch.setattr(perception_wrappers, "fit_mvee_pieces",
                         lambda points, pieces, **kw: calls.append(len(points)) or real_fit(points, pieces, **kw))
     env = EllipsoidFitWrapper(ObstacleGroundingWrapper(FakeSceneEnv(), update_every=4, cameras=("agentview",)))
-    env.reset()
+    ids = [env.reset()[1]["ellipsoids"]["fit_id"]]
     for _ in range(9):
-        env.step(ACTION)
+        ids.append(env.step(ACTION)[-1]["ellipsoids"]["fit_id"])
     assert len(calls) == 3  # reset, step 4, step 8
-    env.reset()
+    # the fit_id names each refit (what CBFActionWrapper compares instead of the rows)
+    assert [ids.index(fit_id) for fit_id in ids] == [0] * 4 + [4] * 4 + [8] * 2 and all(type(i) is int for i in ids)
+    assert env.reset()[1]["ellipsoids"]["fit_id"] not in ids
     assert len(calls) == 4  # a new episode always refits
 
 

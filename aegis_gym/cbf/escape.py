@@ -116,10 +116,11 @@ class StallEscape:
                 self.active = False
                 self._blocked = self._free = self._escaping = 0
             return
-        wanted = math.sqrt(float(nominal[0]) ** 2 + float(nominal[1]) ** 2 + float(nominal[2]) ** 2)
-        got = math.sqrt(float(safe[0]) ** 2 + float(safe[1]) ** 2 + float(safe[2]) ** 2)
-        along = float(nominal[0]) * self.direction[0] + float(nominal[1]) * self.direction[1] + float(
-            nominal[2]) * self.direction[2]
+        n0, n1, n2 = np.asarray(nominal, dtype=np.float64)[:3].tolist()
+        s0, s1, s2 = np.asarray(safe, dtype=np.float64)[:3].tolist()
+        wanted = math.sqrt(n0 ** 2 + n1 ** 2 + n2 ** 2)
+        got = math.sqrt(s0 ** 2 + s1 ** 2 + s2 ** 2)
+        along = n0 * self.direction[0] + n1 * self.direction[1] + n2 * self.direction[2]
         across = math.sqrt(max(wanted * wanted - along * along, 0.0))
         blocked = (intervened and wanted >= self.min_speed and got < self.blocked_ratio * wanted
                    and across >= self.min_across * wanted)

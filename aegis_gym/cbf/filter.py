@@ -532,7 +532,7 @@ class EllipsoidCBF:
             _require_finite(("action", action))
         bodies = protected if isinstance(protected, ProtectedBodies) else ProtectedBodies.stack(protected)
         names = bodies.names
-        if len(set(names)) != len(names):
+        if names is not self._names and len(set(names)) != len(names):  # the last call's names were checked
             raise ValueError(f"protected names must be unique; got {list(names)}")
         if not obstacles or not names:
             return self._step(action, nominal, _NO_BODIES, obstacles, start)

@@ -160,6 +160,8 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.release_guard = bool(release_guard)
         self._held_count = 0
         self.near_distance = None if near_distance is None else positive_float("near_distance", near_distance)
+        self._scene = env.unwrapped.scene  # looked up again on each reset (the env may have been rebuilt)
+        self._fit_id: object = None  # the producer's ``fit_id`` of the obstacles below (None: compare the rows)
         self._obstacle_rows: bytes | None = None  # the valid obstacle rows the obstacles below were built from
         self._obstacles: list[Ellipsoid] = []
         self._obstacle_centers = np.zeros((0, 3))
@@ -172,14 +174,16 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._slot_rows: dict[str, int] = {}
         self._body_names: tuple[str, ...] = ()  # the protected bodies last handed to the filter, and their slots
         self._body_rows = np.zeros(0, dtype=np.int64)
+        self._body_row_list: list[int] | None = None  # ``_body_rows`` as the list ``_body_names`` was built from
         self._slot_links = np.zeros(0, dtype=np.int64)  # per slot, its link's index in ``_links``; -1 on the EE
         self._links: tuple[str, ...] = ()
         self._intervention_count = 0
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
+        self._scene = self.env.unwrapped.scene
         ellipsoids = self._read(info)
-        position, quat = self.env.unwrapped.scene.ee_pose()
+        position, quat = self._scene.ee_pose()
         offset = quat_to_matrix(quat).T @ (np.asarray(ellipsoids["ee_center"]) - position)
         self.filter = EllipsoidCBF(**self._filter_kwargs, ee_semi_axes=ellipsoids["ee_semi_axes"], ee_offset=offset)
         self._intervention_count = 0
@@ -209,7 +213,7 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         active = bool(self._obstacles)
         escaping = self.escape is not None and self.escape.active
         reference = self.escape.reference(nominal) if escaping else nominal
-        pose = self.env.unwrapped.scene.ee_pose() if active or self.observer is not None else None
+        pose = self._scene.ee_pose() if active or self.observer is not None else None
         disturbance = None if self.observer is None else self.observer.estimate(*pose)
         if active:
             bodies, pairs = self._protected_bodies(pose[0], disturbance=disturbance)
@@ -236,26 +240,32 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, reward, terminated, truncated, info
 
     def _read(self, info: dict[str, Any]) -> dict[str, Any]:
-        """Keep the valid obstacles (first ``count`` rows) and the protected slots of ``info["ellipsoids"]``."""
+        """Keep the valid obstacles (first ``count`` rows) and the protected slots of ``info["ellipsoids"]``: the rows are
+        read again only when its ``fit_id`` changes (every step for a producer without one)."""
         producer = "EllipsoidFitWrapper (inside ObstacleGroundingWrapper)"
         ellipsoids = require_info(info, "ellipsoids", "CBFActionWrapper", producer)
         if not ellipsoids.keys() >= _PROTECTED_KEYS:
             missing = [key for key in PROTECTED_FIELDS if key not in ellipsoids]
             raise StackError(f"info['ellipsoids'] lacks {missing}: its producer must write the protected "
                                "ellipsoids (see docs/info_contract.md; EllipsoidFitWrapper does)")
-        count = int(ellipsoids["count"])
-        center, rotation, semi_axes = (np.asarray(ellipsoids[key], dtype=np.float64)[:count] for key in OBSTACLE_FIELDS)
-        rows = center.tobytes() + rotation.tobytes() + semi_axes.tobytes()
-        if rows != self._obstacle_rows:  # the fit changes only when the grounding updates: keep the filter's cache
-            self._obstacle_rows = rows
-            self._obstacles = [Ellipsoid(*fields) for fields in zip(center, rotation, semi_axes)]
-            self._obstacle_centers = center.reshape(-1, 3)
-            self._reach = semi_axes.max(axis=1) if count else np.zeros(0)
+        fit_id = ellipsoids.get("fit_id")
+        if fit_id is None or fit_id != self._fit_id:  # the same fit: the same obstacles (the filter keeps its cache)
+            self._fit_id = fit_id
+            count = int(ellipsoids["count"])
+            center, rotation, semi_axes = (np.asarray(ellipsoids[key], dtype=np.float64)[:count]
+                                           for key in OBSTACLE_FIELDS)
+            rows = center.tobytes() + rotation.tobytes() + semi_axes.tobytes()
+            if rows != self._obstacle_rows:  # without a fit_id, the rows themselves say whether the fit changed
+                self._obstacle_rows = rows
+                self._obstacles = [Ellipsoid(*fields) for fields in zip(center, rotation, semi_axes)]
+                self._obstacle_centers = center.reshape(-1, 3)
+                self._reach = semi_axes.max(axis=1) if count else np.zeros(0)
         self._slots = len(ellipsoids["center"])
         self._protected = {key: ellipsoids[key] for key in PROTECTED_FIELDS}
         names, twists = ellipsoids["protected_names"], ellipsoids["protected_twist"]
         if names != self._slot_names or twists != self._slot_twists:  # fixed by the fit layer: set up once
             self._slot_names, self._slot_twists = tuple(names), tuple(twists)
+            self._body_row_list = None
             self._slot_rows = {name: row for row, name in enumerate(self._slot_names)}
             self._links = tuple(dict.fromkeys(twist for twist in self._slot_twists if twist != EE_TWIST))
             self._slot_links = np.array([-1 if twist == EE_TWIST else self._links.index(twist)
@@ -284,15 +294,17 @@ class CBFActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         links = tuple(link for link, kinematics_row in zip(self._links, on_link.tolist()) if kinematics_row >= 0)
         link_arrays = _NO_LINKS
         if links:
-            kinematics = self.env.unwrapped.scene.link_kinematics(links)
+            kinematics = self._scene.link_kinematics(links)
             link_arrays = tuple(np.asarray(array, dtype=np.float64)
                                 for array in (kinematics.positions, kinematics.twist_maps, kinematics.drift))
         arrays = _rows_bodies(rows, body_links, slots["protected_center"], slots["protected_rotation"],
                               slots["protected_semi_axes"], np.asarray(ee_position, dtype=np.float64),
                               _NO_TWIST if disturbance is None else disturbance, *link_arrays, self.drift)
-        names = slots["protected_names"]
         self._body_rows = rows  # the record's slot of each body (its names are the filter report's ``protected``)
-        self._body_names = tuple([names[row] for row in rows.tolist()])
+        row_list = rows.tolist()
+        if row_list != self._body_row_list:  # the same bodies keep the same names tuple (the filter checked it)
+            names = slots["protected_names"]
+            self._body_row_list, self._body_names = row_list, tuple([names[row] for row in row_list])
         return ProtectedBodies(self._body_names, *arrays), pairs if prune else None
 
     def _drop_lands_on_obstacle(self) -> bool:

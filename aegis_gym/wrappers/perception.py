@@ -16,6 +16,7 @@ Both only translate between the Gymnasium API and :mod:`aegis_gym.perception.pip
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -68,6 +69,8 @@ GRASP_LIFT_M = 0.03
 """Rise of the gripper after a grasp before the depth-only path looks at the held object (clear of its support)."""
 CARRIED_ATTEMPTS = 3
 MIN_GEOMETRY_POINTS = 4
+_FIT_IDS = itertools.count(1)
+"""``info["ellipsoids"]["fit_id"]``: one number per obstacle refit, unique in the process."""
 """Fewest points of an object's own geometry that bound a solid (an MVEE needs 4 off a plane)."""
 
 Identifier = Callable[[Any, Mapping[str, Any]], str]
@@ -773,14 +776,19 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._carried_source: CarriedCapture | None = None
         self._carried_shape: Ellipsoid | None = None  # in the frame it rides in
         self._fit_ms = 0.0
+        self._fit_id = 0  # no refit yet
+        self._scene = scene  # looked up again on each reset (the env may have been rebuilt)
+        self._grounding: gym.Env | None = None  # the wrapper inside with ``carried``, found once per episode
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
+        self._scene = self.env.unwrapped.scene
+        self._grounding = None
         instruction = str(info.get("instruction", "")).lower()
         tall = any(keyword in instruction for keyword in self.tall_object_keywords) and "carried_object" not in self.protect
         self._episode_semi_axes = self.tall_object_semi_axes if tall else self.ee_semi_axes
         if self.gripper_geometry == "collision_mesh" and self._gripper_mesh is None:
-            scene = self.env.unwrapped.scene
+            scene = self._scene
             position, quat = scene.ee_pose()
             local = (np.asarray(scene.gripper_points(), dtype=np.float64) - position) @ quat_to_matrix(quat)
             self._gripper_mesh = fit_mvee(local)
@@ -803,8 +811,21 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 "inside it has: put ObstacleGroundingWrapper inside EllipsoidFitWrapper"
             ) from error
 
+    def _carried_capture(self) -> CarriedCapture | None:
+        """The grounding's ``carried`` (as ``_grounding_attr`` reads it), from the wrapper that has it, found once per
+        episode: the per-step read."""
+        if self._grounding is None:
+            env = self.env
+            while not hasattr(env, "carried") and isinstance(env, gym.Wrapper):
+                env = env.env
+            if not hasattr(env, "carried"):
+                return self._grounding_attr("carried")  # raises its error
+            self._grounding = env
+        return self._grounding.carried
+
     def _refit_obstacles(self) -> None:
         start = time.perf_counter()
+        self._fit_id = next(_FIT_IDS)
         clouds = self._grounding_attr("clouds")
         fitted = [(cloud.name, cloud.role, self._grown(piece))
                   for cloud in clouds if len(cloud.points) >= self.min_points
@@ -830,7 +851,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _carried_world(self, scene: Any) -> Pose | None:
         """The carried object's ellipsoid now (fitted once per capture in its frame), or None."""
-        capture = self._grounding_attr("carried")
+        capture = self._carried_capture()
         if capture is None:
             self._carried_source = self._carried_shape = None
             return None
@@ -868,7 +889,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if grounding["updated_at_step"] != self._fitted_at:
             self._refit_obstacles()
             self._fitted_at = grounding["updated_at_step"]
-        scene = self.env.unwrapped.scene
+        scene = self._scene
         ee = None if self._gripper_parts is not None else self._gripper_pose(scene)
         active, protected = self._protected(scene, ee)
         if ee is None:  # the gripper fields repeat its first part
@@ -884,8 +905,11 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "protected_names": self.protected_names,
             "protected_twist": self.protected_twist,
             "protected_active": active,
-            **{f"protected_{key}": value for key, value in protected.items()},
+            "protected_center": protected["center"],
+            "protected_rotation": protected["rotation"],
+            "protected_semi_axes": protected["semi_axes"],
             "fit_ms": float(self._fit_ms),
+            "fit_id": self._fit_id,
         }
 
 
