@@ -89,7 +89,7 @@ class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.terminate_on_collision = bool(terminate_on_collision)
         self.displacement_threshold_m = float(displacement_threshold_m)
         self.criterion = criterion
-        scene = env.unwrapped.scene
+        scene = self._scene = env.unwrapped.scene  # looked up again on each reset (the env may have been rebuilt)
         self._substeps = isinstance(scene, ContactScene)
         self._held = getattr(scene, "held_object", None) if self._substeps else None
         self._obstacle = ""
@@ -106,10 +106,12 @@ class CollisionMonitorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     @property
     def scene(self) -> Any:
-        return self.env.unwrapped.scene
+        return self._scene
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
+        self._scene = self.env.unwrapped.scene
+        self._held = getattr(self._scene, "held_object", None) if self._substeps else None
         self._obstacle = self.scene.active_obstacle()["name"]
         support = self.scene.object_support(self._obstacle) if self._substeps and self._obstacle else ""
         self._support = support if support in (self.scene.pedestal_names() if support else ()) else ""
