@@ -69,9 +69,9 @@ GRASP_LIFT_M = 0.03
 """Rise of the gripper after a grasp before the depth-only path looks at the held object (clear of its support)."""
 CARRIED_ATTEMPTS = 3
 MIN_GEOMETRY_POINTS = 4
+"""Fewest points of an object's own geometry that bound a solid (an MVEE needs 4 off a plane)."""
 _FIT_IDS = itertools.count(1)
 """``info["ellipsoids"]["fit_id"]``: one number per obstacle refit, unique in the process."""
-"""Fewest points of an object's own geometry that bound a solid (an MVEE needs 4 off a plane)."""
 
 Identifier = Callable[[Any, Mapping[str, Any]], str]
 Grounder = Callable[[Any, CameraFrame, str], np.ndarray]
