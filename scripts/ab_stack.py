@@ -41,7 +41,7 @@ def _import_tree(tree: Path) -> None:
     sys.path.insert(0, str(tree))
 
 
-def child(tree: Path, core: int, out: Path, episode_steps: int) -> None:
+def child(tree: Path, core: int, out: Path, episode_steps: int, scenarios: int) -> None:
     """Step the tree's aegis_wb stack on command (``go N`` on stdin, ``end``); save (safety s, base s) per step."""
     os.sched_setaffinity(0, {core})
     _import_tree(tree)
@@ -66,7 +66,7 @@ def child(tree: Path, core: int, out: Path, episode_steps: int) -> None:
 
     layers = {**safety_layers(tree / "conf", "aegis_wb"), "monitor": {}}
     stacks = []
-    for suite, task, level in EXPERT_SCENARIOS:
+    for suite, task, level in EXPERT_SCENARIOS[:scenarios]:
         base = Timer(gym.make(aegis_gym.SAFELIBERO_ID, suite=suite, task=task, level=level, cameras=()))
         stack = aegis_gym.make_safe_env(base, **layers)
         inner = stack.env = Timer(stack.env)  # just inside the monitor
@@ -110,18 +110,20 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--chunks", type=int, default=60, help="alternations (each tree steps once per chunk)")
     parser.add_argument("--chunk", type=int, default=25, help="steps per tree per chunk")
     parser.add_argument("--episode-steps", type=int, default=300, help="steps of each expert episode at most")
+    parser.add_argument("--scenarios", type=int, default=len(EXPERT_SCENARIOS),
+                        help=f"the first N of the {len(EXPERT_SCENARIOS)} expert scenarios")
     parser.add_argument("--core", type=int, default=max(os.sched_getaffinity(0)), help="the core both run on")
     parser.add_argument("--child", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child is not None:
-        child(args.child, args.core, args.out, args.episode_steps)
+        child(args.child, args.core, args.out, args.episode_steps, args.scenarios)
         return {}
     for name in ("old", "new"):
         if not (getattr(args, name) / "aegis_gym" / "__init__.py").is_file():
             parser.error(f"--{name} {getattr(args, name)} is not a source tree (no aegis_gym/__init__.py in it)")
-    if args.chunks < 1 or args.chunk < 1 or args.episode_steps < 1:
-        parser.error("--chunks, --chunk and --episode-steps must be >= 1")
+    if min(args.chunks, args.chunk, args.episode_steps, args.scenarios) < 1 or args.scenarios > len(EXPERT_SCENARIOS):
+        parser.error(f"--chunks, --chunk and --episode-steps must be >= 1, --scenarios 1 to {len(EXPERT_SCENARIOS)}")
     out_dir = Path(os.environ.get("TMPDIR", "/tmp"))
     procs, outs = {}, {}
     for name in ("old", "new"):
@@ -129,7 +131,7 @@ def main(argv: list[str] | None = None) -> dict:
         procs[name] = subprocess.Popen(
             [sys.executable, __file__, "--old", str(args.old), "--new", str(args.new), "--child",
              str(getattr(args, name)), "--out", str(outs[name]), "--core", str(args.core),
-             "--episode-steps", str(args.episode_steps)],
+             "--episode-steps", str(args.episode_steps), "--scenarios", str(args.scenarios)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         for name, proc in procs.items():

@@ -5,6 +5,7 @@ that a once-per-step check misses; and (fast, no simulator) the expert-clearance
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 
 import gymnasium as gym
@@ -209,3 +210,22 @@ def test_the_clearance_accounting_classes_every_episode_and_counts_each_runs_suc
     assert result["II"]["successes"]["layer"]["total"] == 0 and result["II"]["differ"] == []
     with pytest.raises(ValueError, match="run 'short' has no record of 1 ghost-run episodes, e.g. spatial/0/II"):
         module.accounting(scenarios, {"short": bare[:3]})
+
+
+@pytest.mark.slow
+def test_the_ab_benchmark_steps_two_trees_in_turn_and_prints_one_json_object(capsys):
+    module = load_script("ab_stack")
+    result = module.main(["--old", str(ROOT), "--new", str(ROOT), "--scenarios", "1", "--chunks", "2", "--chunk", "5",
+                          "--episode-steps", "8"])
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == result
+    assert result["steps"] == 10  # two chunks of five steps each, an episode restarted after eight
+    for tree in ("old", "new"):
+        assert result[tree]["safety_us"] > 0 and result[tree]["base_step_ms"] > 0 and 0 < result[tree]["ratio"] < 1
+    assert result["ratio_change"] == pytest.approx(result["new"]["ratio"] / result["old"]["ratio"] - 1.0)
+
+
+def test_the_ab_benchmark_refuses_a_path_that_is_not_a_source_tree(tmp_path, capsys):
+    module = load_script("ab_stack")
+    with pytest.raises(SystemExit):
+        module.main(["--old", str(tmp_path), "--new", str(ROOT)])
+    assert "is not a source tree (no aegis_gym/__init__.py in it)" in capsys.readouterr().err
