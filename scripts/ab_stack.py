@@ -25,13 +25,13 @@ import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-EXPERT_SCENARIOS = (("spatial", 1, "II"), ("object", 1, "II"), ("goal", 1, "II"), ("long", 2, "II"))
-"""``bench_stack.py``'s expert scenarios (kept equal to them: each tree may have its own copy of that script)."""
+SCRIPTS = Path(__file__).resolve().parent
+"""This tree's scripts: ``bench_stack.py`` gives the expert episodes and the timed stack (imported only once the
+tree to measure is the ``aegis_gym`` on the path, as it imports the package)."""
 
 
 def _import_tree(tree: Path) -> None:
@@ -41,7 +41,7 @@ def _import_tree(tree: Path) -> None:
     sys.path.insert(0, str(tree))
 
 
-def child(tree: Path, core: int, out: Path, episode_steps: int, scenarios: int) -> None:
+def child(tree: Path, core: int, out: Path, episode_steps: int, scenarios: int | None) -> None:
     """Step the tree's aegis_wb stack on command (``go N`` on stdin, ``end``); save (safety s, base s) per step."""
     os.sched_setaffinity(0, {core})
     _import_tree(tree)
@@ -55,22 +55,12 @@ def child(tree: Path, core: int, out: Path, episode_steps: int, scenarios: int) 
     if not Path(aegis_gym.__file__).resolve().is_relative_to(tree.resolve()):
         raise RuntimeError(f"imported aegis_gym from {aegis_gym.__file__}, not from {tree}")
 
-    class Timer(gym.Wrapper):
-        last = 0.0
-
-        def step(self, action):
-            start = time.perf_counter()
-            result = self.env.step(action)
-            self.last = time.perf_counter() - start
-            return result
+    sys.path.append(str(SCRIPTS))
+    from bench_stack import EXPERT_SCENARIOS, safe_stack
 
     layers = {**safety_layers(tree / "conf", "aegis_wb"), "monitor": {}}
-    stacks = []
-    for suite, task, level in EXPERT_SCENARIOS[:scenarios]:
-        base = Timer(gym.make(aegis_gym.SAFELIBERO_ID, suite=suite, task=task, level=level, cameras=()))
-        stack = aegis_gym.make_safe_env(base, **layers)
-        inner = stack.env = Timer(stack.env)  # just inside the monitor
-        stacks.append((stack, base, inner))
+    stacks = [safe_stack(gym.make(aegis_gym.SAFELIBERO_ID, suite=suite, task=task, level=level, cameras=()), layers)
+              for suite, task, level in EXPERT_SCENARIOS[:scenarios]]
     times: list[tuple[float, float]] = []
     episode = {"index": -1, "left": 0}
     with threadpool_limits(1, user_api="blas"):
@@ -90,7 +80,7 @@ def child(tree: Path, core: int, out: Path, episode_steps: int, scenarios: int) 
                 stack, base, inner = stacks[episode["index"]]
                 action = episode["expert"].act(episode["obs"], episode["info"])
                 obs, _, terminated, truncated, info = stack.step(action)
-                times.append((inner.last - base.last, base.last))
+                times.append((inner.last_step_s - base.last_step_s, base.last_step_s))
                 episode.update(obs=obs, info=info, left=0 if terminated or truncated else episode["left"] - 1)
             print("ok", flush=True)
     np.save(out, np.array(times))
@@ -110,8 +100,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--chunks", type=int, default=60, help="alternations (each tree steps once per chunk)")
     parser.add_argument("--chunk", type=int, default=25, help="steps per tree per chunk")
     parser.add_argument("--episode-steps", type=int, default=300, help="steps of each expert episode at most")
-    parser.add_argument("--scenarios", type=int, default=len(EXPERT_SCENARIOS),
-                        help=f"the first N of the {len(EXPERT_SCENARIOS)} expert scenarios")
+    parser.add_argument("--scenarios", type=int, help="only the first N of bench_stack.py's expert scenarios (default: all)")
     parser.add_argument("--core", type=int, default=max(os.sched_getaffinity(0)), help="the core both run on")
     parser.add_argument("--child", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, help=argparse.SUPPRESS)
@@ -122,8 +111,8 @@ def main(argv: list[str] | None = None) -> dict:
     for name in ("old", "new"):
         if not (getattr(args, name) / "aegis_gym" / "__init__.py").is_file():
             parser.error(f"--{name} {getattr(args, name)} is not a source tree (no aegis_gym/__init__.py in it)")
-    if min(args.chunks, args.chunk, args.episode_steps, args.scenarios) < 1 or args.scenarios > len(EXPERT_SCENARIOS):
-        parser.error(f"--chunks, --chunk and --episode-steps must be >= 1, --scenarios 1 to {len(EXPERT_SCENARIOS)}")
+    if min(args.chunks, args.chunk, args.episode_steps) < 1 or (args.scenarios is not None and args.scenarios < 1):
+        parser.error("--chunks, --chunk, --episode-steps and --scenarios must be >= 1")
     out_dir = Path(os.environ.get("TMPDIR", "/tmp"))
     procs, outs = {}, {}
     for name in ("old", "new"):
@@ -131,7 +120,7 @@ def main(argv: list[str] | None = None) -> dict:
         procs[name] = subprocess.Popen(
             [sys.executable, __file__, "--old", str(args.old), "--new", str(args.new), "--child",
              str(getattr(args, name)), "--out", str(outs[name]), "--core", str(args.core),
-             "--episode-steps", str(args.episode_steps), "--scenarios", str(args.scenarios)],
+             "--episode-steps", str(args.episode_steps), *(["--scenarios", str(args.scenarios)] if args.scenarios is not None else [])],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         for name, proc in procs.items():

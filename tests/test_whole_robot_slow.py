@@ -229,3 +229,6 @@ def test_the_ab_benchmark_refuses_a_path_that_is_not_a_source_tree(tmp_path, cap
     with pytest.raises(SystemExit):
         module.main(["--old", str(tmp_path), "--new", str(ROOT)])
     assert "is not a source tree (no aegis_gym/__init__.py in it)" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        module.main(["--old", str(ROOT), "--new", str(ROOT), "--scenarios", "0"])
+    assert "--scenarios must be >= 1" in capsys.readouterr().err
