@@ -84,6 +84,29 @@ def test_the_sent_action_is_still_certified():
     assert safe[2] > 0.5  # it climbs while the approach is cut to alpha * h
 
 
+def test_a_grasp_or_a_release_restarts_the_count():
+    """The blocked steps before the gripper command changes sign, and grasp_steps after it, do not add up to a
+    stall: a policy that closes (or opens) the gripper means to stay where it is."""
+    closing, cancelled_closing = PUSH.copy(), CANCELLED.copy()
+    closing[6] = cancelled_closing[6] = 1.0
+    escape = StallEscape(window=3, grasp_steps=4)
+    escape.reset()
+    for _ in range(2):
+        escape.update(PUSH, CANCELLED, intervened=True)  # two blocked steps with the gripper open
+    for _ in range(4):  # the policy closes: these steps do not count
+        escape.update(closing, cancelled_closing, intervened=True)
+    assert not escape.active
+    for _ in range(2):
+        escape.update(closing, cancelled_closing, intervened=True)
+    assert not escape.active  # the count started again at the grasp: 2 of 3
+    escape.update(closing, cancelled_closing, intervened=True)
+    assert escape.active and escape.count == 1
+    off = StallEscape(window=3, grasp_steps=0)  # 0: the gripper is not looked at
+    for action in (PUSH, closing, PUSH):
+        off.update(action, CANCELLED, intervened=True)
+    assert off.active
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
@@ -93,6 +116,8 @@ def test_the_sent_action_is_still_certified():
         ({"min_across": -0.1}, "min_across must be a finite number >= 0"),
         ({"direction": (0.0, 0.0, 0.0)}, "direction must be non-zero"),
         ({"direction": (0.0, np.nan, 1.0)}, "direction must be finite"),
+        ({"grasp_steps": -1}, "grasp_steps must be an int >= 0"),
+        ({"grasp_steps": 2.5}, "grasp_steps must be an int >= 0"),
     ],
 )
 def test_bad_arguments(kwargs, message):

@@ -12,7 +12,10 @@ and the nominal translation ran mostly across ``direction``: a blocked *descent*
 an obstacle is not helped by climbing),
 raises the **reference**'s velocity along ``direction`` (default: straight up, over obstacles that
 stand on a table) to at least ``speed``, keeping its other components, until the filter has not intervened for ``release_steps``
-steps (the way is clear) or ``max_steps`` have passed. Only the reference changes: the action
+steps (the way is clear) or ``max_steps`` have passed. When the policy's gripper command changes sign
+(it closes or opens the gripper), the count starts again and the next ``grasp_steps`` steps do not
+count: a policy that grasps or releases means to stay where it is, and lifting the hand then would
+close the fingers on nothing. Only the reference changes: the action
 that is sent is still the filter's certified solution, so the escape cannot break the barrier
 condition; it only chooses which safe action is closest to what the policy wants.
 
@@ -56,6 +59,9 @@ class StallEscape:
         direction: (3,) world direction of the escape (normalised); up by default.
         max_steps: longest escape (steps, ≥ 1); then it waits for a new stall.
         release_steps: consecutive steps without intervention that end an escape (≥ 1).
+        grasp_steps: after the nominal gripper command changes sign (the policy closes or opens the
+            gripper) no step counts as blocked for this many steps and the count starts again
+            (≥ 0; 0: off): a policy that grasps or releases means to stay where it is.
 
     Attributes:
         active: escaping now (the next :meth:`reference` includes the escape).
@@ -70,17 +76,21 @@ class StallEscape:
     direction: tuple[float, float, float] = (0.0, 0.0, 1.0)
     max_steps: int = 60
     release_steps: int = 5
+    grasp_steps: int = 15
     active: bool = field(default=False, init=False)
     count: int = field(default=0, init=False)
     _blocked: int = field(default=0, init=False, repr=False)
     _free: int = field(default=0, init=False, repr=False)
     _escaping: int = field(default=0, init=False, repr=False)
+    _gripper: float = field(default=0.0, init=False, repr=False)
+    _since_gripper: int = field(default=0, init=False, repr=False)
 
     def __post_init__(self) -> None:
-        for name in ("window", "max_steps", "release_steps"):
+        for name, least in (("window", 1), ("max_steps", 1), ("release_steps", 1), ("grasp_steps", 0)):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1; got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+                raise ValueError(f"{name} must be an int >= {least}; got {value!r}")
+        self._since_gripper = self.grasp_steps
         self.blocked_ratio = positive_float("blocked_ratio", self.blocked_ratio)
         self.min_speed = positive_float("min_speed", self.min_speed, allow_zero=True)
         self.min_across = positive_float("min_across", self.min_across, allow_zero=True)
@@ -95,6 +105,7 @@ class StallEscape:
         """Start an episode: no stall, no escape."""
         self.active, self.count = False, 0
         self._blocked = self._free = self._escaping = 0
+        self._gripper, self._since_gripper = 0.0, self.grasp_steps
 
     def reference(self, nominal: np.ndarray) -> np.ndarray:
         """The action the filter should project: ``nominal``, its velocity along ``direction`` raised to
@@ -109,6 +120,13 @@ class StallEscape:
 
     def update(self, nominal: np.ndarray, safe: np.ndarray, *, intervened: bool) -> None:
         """Feed one filter step (the nominal action, the safe one, whether the filter intervened)."""
+        gripper = float(nominal[6])
+        if gripper * self._gripper < 0.0:  # the policy closes or opens the gripper
+            self._since_gripper = 0
+        elif self._since_gripper < self.grasp_steps:
+            self._since_gripper += 1
+        if gripper != 0.0:
+            self._gripper = gripper
         if self.active:
             self._escaping += 1
             self._free = 0 if intervened else self._free + 1
@@ -123,7 +141,7 @@ class StallEscape:
         along = n0 * self.direction[0] + n1 * self.direction[1] + n2 * self.direction[2]
         across = math.sqrt(max(wanted * wanted - along * along, 0.0))
         blocked = (intervened and wanted >= self.min_speed and got < self.blocked_ratio * wanted
-                   and across >= self.min_across * wanted)
+                   and across >= self.min_across * wanted and self._since_gripper >= self.grasp_steps)
         self._blocked = self._blocked + 1 if blocked else 0
         if self._blocked >= self.window:
             self.active = True

@@ -18,7 +18,7 @@ fit:
   max_obstacles: 4            # obstacle + pedestal, 2 pieces each
   carried_clearance: 0.01     # 1 cm round the carried object: its pose is the grasp's, and it shifts in the fingers
 cbf:
-  escape: {}                  # a policy blocked for 10 steps is steered up over the obstacle (StallEscape defaults)
+  escape: {}                  # a policy blocked for 10 steps is steered up over the obstacle; not while it closes or opens the gripper (StallEscape defaults, grasp_steps 15)
   observer: {}                # the end effector's measured motion the last action does not explain is its drift
   margin: 0.001               # 1 mm: the one-step lag of the observer after a sudden command (docs/design.md, "The tracking observer")
   z_refine: 4                 # each row's virtual vector climbs to the ellipsoids' distance first (docs/design.md, "The virtual vector's lag")
