@@ -90,7 +90,6 @@ class StallEscape:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
                 raise ValueError(f"{name} must be an int >= {least}; got {value!r}")
-        self._since_gripper = self.grasp_steps
         self.blocked_ratio = positive_float("blocked_ratio", self.blocked_ratio)
         self.min_speed = positive_float("min_speed", self.min_speed, allow_zero=True)
         self.min_across = positive_float("min_across", self.min_across, allow_zero=True)
@@ -100,6 +99,7 @@ class StallEscape:
         if not norm > 0.0:
             raise ValueError(f"direction must be non-zero; got {direction.tolist()}")
         self.direction = tuple((direction / norm).tolist())
+        self.reset()
 
     def reset(self) -> None:
         """Start an episode: no stall, no escape."""

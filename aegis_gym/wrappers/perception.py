@@ -778,12 +778,12 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._fit_ms = 0.0
         self._fit_id = 0  # no refit yet
         self._scene = scene  # looked up again on each reset (the env may have been rebuilt)
-        self._grounding: gym.Env | None = None  # the wrapper inside with ``carried``, found once per episode
+        self._providers: dict[str, gym.Env] = {}  # attribute -> the wrapper inside that has it, found once per episode
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         self._scene = self.env.unwrapped.scene
-        self._grounding = None
+        self._providers = {}
         instruction = str(info.get("instruction", "")).lower()
         tall = any(keyword in instruction for keyword in self.tall_object_keywords) and "carried_object" not in self.protect
         self._episode_semi_axes = self.tall_object_semi_axes if tall else self.ee_semi_axes
@@ -803,25 +803,19 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, reward, terminated, truncated, info
 
     def _grounding_attr(self, name: str) -> Any:
-        try:
-            return self.env.get_wrapper_attr(name)
-        except AttributeError as error:
-            raise StackError(
-                f"EllipsoidFitWrapper reads the grounded clouds with env.get_wrapper_attr({name!r}), which no wrapper "
-                "inside it has: put ObstacleGroundingWrapper inside EllipsoidFitWrapper"
-            ) from error
-
-    def _carried_capture(self) -> CarriedCapture | None:
-        """The grounding's ``carried`` (as ``_grounding_attr`` reads it), from the wrapper that has it, found once per
-        episode: the per-step read."""
-        if self._grounding is None:
-            env = self.env
-            while not hasattr(env, "carried") and isinstance(env, gym.Wrapper):
-                env = env.env
-            if not hasattr(env, "carried"):
-                return self._grounding_attr("carried")  # raises its error
-            self._grounding = env
-        return self._grounding.carried
+        """``name`` (``clouds``, ``carried``) of the first wrapper inside that has it, as ``env.get_wrapper_attr`` finds
+        it; the wrapper is looked up once per episode (``carried`` is read on every step)."""
+        provider = self._providers.get(name)
+        if provider is None:
+            provider = self.env
+            while not hasattr(provider, name) and isinstance(provider, gym.Wrapper):
+                provider = provider.env
+            if not hasattr(provider, name):
+                raise StackError(
+                    f"EllipsoidFitWrapper reads the grounded clouds with env.get_wrapper_attr({name!r}), which no "
+                    "wrapper inside it has: put ObstacleGroundingWrapper inside EllipsoidFitWrapper")
+            self._providers[name] = provider
+        return getattr(provider, name)
 
     def _refit_obstacles(self) -> None:
         start = time.perf_counter()
@@ -851,7 +845,7 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _carried_world(self, scene: Any) -> Pose | None:
         """The carried object's ellipsoid now (fitted once per capture in its frame), or None."""
-        capture = self._carried_capture()
+        capture = self._grounding_attr("carried")
         if capture is None:
             self._carried_source = self._carried_shape = None
             return None
