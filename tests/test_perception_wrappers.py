@@ -227,7 +227,7 @@ class GroundingInfoOnly(gym.Wrapper):
 
 def test_fit_wrapper_over_a_producer_without_clouds_says_what_to_add():
     env = EllipsoidFitWrapper(GroundingInfoOnly(FakeSceneEnv()))
-    message = r"reads the grounded clouds with env.get_wrapper_attr\('clouds'\), which no wrapper inside it has"
+    message = r"reads the grounding's 'clouds' from a wrapper inside it, and no wrapper inside it has one"
     with pytest.raises(RuntimeError, match=message):
         env.reset()
 

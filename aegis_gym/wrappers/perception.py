@@ -803,8 +803,8 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, reward, terminated, truncated, info
 
     def _grounding_attr(self, name: str) -> Any:
-        """``name`` (``clouds``, ``carried``) of the first wrapper inside that has it, as ``env.get_wrapper_attr`` finds
-        it; the wrapper is looked up once per episode (``carried`` is read on every step)."""
+        """``name`` (``clouds``, ``carried``) of the first wrapper inside that has it (the wrapper chain walked as
+        ``env.get_wrapper_attr`` walks it), looked up once per episode (``carried`` is read on every step)."""
         provider = self._providers.get(name)
         if provider is None:
             provider = self.env
@@ -812,8 +812,8 @@ class EllipsoidFitWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 provider = provider.env
             if not hasattr(provider, name):
                 raise StackError(
-                    f"EllipsoidFitWrapper reads the grounded clouds with env.get_wrapper_attr({name!r}), which no "
-                    "wrapper inside it has: put ObstacleGroundingWrapper inside EllipsoidFitWrapper")
+                    f"EllipsoidFitWrapper reads the grounding's {name!r} from a wrapper inside it, and no wrapper "
+                    "inside it has one: put ObstacleGroundingWrapper inside EllipsoidFitWrapper")
             self._providers[name] = provider
         return getattr(provider, name)
 
